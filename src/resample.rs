@@ -1,0 +1,1 @@
+//! Back-rotation resampling (nearest, bilinear, Catmull-Rom bicubic).
