@@ -9,7 +9,9 @@
 
 pub mod abtf;
 pub mod build;
+pub mod golden;
 pub mod image_buf;
+pub mod inspect;
 pub mod lighting;
 pub mod profile;
 pub mod resample;

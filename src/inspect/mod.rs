@@ -1,0 +1,14 @@
+//! Inspection: compare a part's ABTF against a golden reference.
+//!
+//! The part never sits on the turntable exactly where the golden part sat, and
+//! every later step (per-pixel, per-situation deviation) compares pixels at
+//! the same ABTF coordinates, so the first step is [`register()`]: find the rigid
+//! placement error `golden_from_sample` to a small fraction of a pixel, then
+//! warp every plane of the sample into the golden frame.
+
+pub mod register;
+
+pub use register::{
+    RegisterError, RegisterOptions, RegistrationResult, Representation, Rigid, register,
+    warp_rigid, warp_rigid_into,
+};
