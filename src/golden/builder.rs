@@ -1,0 +1,838 @@
+//! Building and extending a golden model: registration, streaming warped
+//! accumulation, atomic commit.
+//!
+//! Shape of the work, and why: a golden model of hundreds of parts with
+//! hundreds of situations each is far larger than memory, but every output
+//! plane depends only on the same plane of every part. So the build first
+//! does what needs whole parts (one registration image per part, a streamed
+//! pass; registration of every part to the first), then rayon workers take
+//! one situation at a time, read that plane of each part from its memory
+//! mapping, warp it into the golden frame and fold it into f64 Welford
+//! accumulators, and hand the finished mean and M2 planes to the positional
+//! ABTF writers. Peak memory is about threads × (a few planes); the parts
+//! themselves are only mapped.
+//!
+//! Validity is per pixel: a golden pixel whose source position in a part
+//! falls outside that part's image is not accumulated for that part, so the
+//! count is a per-pixel plane, not one number. The reference part covers
+//! every golden pixel, so every count is at least 1.
+//!
+//! Atomicity: everything is written into `.NAME.tmp-PID-N` beside the target
+//! and only a complete, synced folder is moved into place (a rename for a new
+//! model, an atomic exchange for an extension; see `docs/golden-format.md`).
+//! Any failure, or a cancel, removes the temporary folder, so the target is
+//! either untouched or complete.
+
+use super::model::{
+    COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
+    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE,
+};
+use super::noise::storage_step_of;
+use super::welford;
+use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
+use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
+use crate::image_buf::ImageF32;
+use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
+use crate::lighting::{Situation, SituationTable};
+use rayon::prelude::*;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
+
+/// Situations of two parts are the same when θ and φ agree within this
+/// (degrees), the tolerance of the ABTF situation table.
+const ANGLE_TOL_DEG: f64 = 1e-6;
+/// Relative tolerance on the pixel pitch of two parts.
+const MM_PER_PX_REL_TOL: f64 = 1e-6;
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Mean over situations of the channel mean: the image parts are registered
+/// with. Averaging all lighting situations cancels most of the direction-
+/// dependent shading and keeps the part's texture and shape, which stay put
+/// with the part; computed in f64 over a streamed pass (one plane per worker
+/// in memory).
+pub fn registration_image(reader: &AbtfReader) -> Result<ImageF32, GoldenError> {
+    let h = reader.header();
+    let (width, height, ch) = (h.width, h.height, h.channels as usize);
+    let pixels = width as usize * height as usize;
+    let spp = reader.samples_per_plane();
+    let n = reader.plane_count();
+    let sum = (0..n)
+        .into_par_iter()
+        .try_fold(
+            || (vec![0f64; pixels], vec![0f32; spp]),
+            |(mut acc, mut buf), i| {
+                reader.read_plane_f32(i, &mut buf)?;
+                for (a, px) in acc.iter_mut().zip(buf.chunks_exact(ch)) {
+                    *a += px.iter().map(|&v| f64::from(v)).sum::<f64>();
+                }
+                Ok::<_, GoldenError>((acc, buf))
+            },
+        )
+        .map(|r| r.map(|(acc, _)| acc))
+        .try_reduce(
+            || vec![0f64; pixels],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                Ok(a)
+            },
+        )?;
+    let scale = 1.0 / (n as f64 * ch as f64);
+    Ok(ImageF32 {
+        width,
+        height,
+        channels: 1,
+        data: sum.iter().map(|&s| (s * scale) as f32).collect(),
+    })
+}
+
+/// Smallest difference between two angles in degrees, wrapping at 360.
+fn angle_diff_deg(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(360.0);
+    d.min(360.0 - d)
+}
+
+/// Check that a part (`header` of `path`) can join a model whose frame is
+/// described by `reference` (of `reference_path`). Names what differs.
+pub(crate) fn check_compatible(
+    reference: &AbtfHeader,
+    reference_path: &Path,
+    header: &AbtfHeader,
+    path: &Path,
+) -> Result<(), GoldenError> {
+    let differs = |what: String| {
+        Err(GoldenError::Incompatible {
+            path: path.to_path_buf(),
+            reference: reference_path.to_path_buf(),
+            what,
+        })
+    };
+    if (header.width, header.height) != (reference.width, reference.height) {
+        return differs(format!(
+            "size {}x{} pixels, the reference has {}x{}",
+            header.width, header.height, reference.width, reference.height
+        ));
+    }
+    if header.channels != reference.channels {
+        return differs(format!(
+            "{} channels, the reference has {}",
+            header.channels, reference.channels
+        ));
+    }
+    let (a, b) = (
+        header.situations.situations(),
+        reference.situations.situations(),
+    );
+    if a.len() != b.len() {
+        return differs(format!(
+            "{} lighting situations, the reference has {}",
+            a.len(),
+            b.len()
+        ));
+    }
+    for (i, (s, r)) in a.iter().zip(b).enumerate() {
+        if (s.theta_deg - r.theta_deg).abs() > ANGLE_TOL_DEG
+            || angle_diff_deg(s.phi_deg, r.phi_deg) > ANGLE_TOL_DEG
+        {
+            return differs(format!(
+                "situation {i} is (theta {}, phi {}) deg, the reference has (theta {}, phi {}) deg",
+                s.theta_deg, s.phi_deg, r.theta_deg, r.phi_deg
+            ));
+        }
+    }
+    if (header.mm_per_px - reference.mm_per_px).abs() > MM_PER_PX_REL_TOL * reference.mm_per_px {
+        return differs(format!(
+            "pixel pitch {} mm, the reference has {} mm",
+            header.mm_per_px, reference.mm_per_px
+        ));
+    }
+    if header.metadata.profile != reference.metadata.profile {
+        return differs(format!(
+            "profile `{}`, the reference has `{}`",
+            header.metadata.profile, reference.metadata.profile
+        ));
+    }
+    Ok(())
+}
+
+/// A temporary folder removed on drop unless `keep` is set.
+struct TempDir {
+    path: PathBuf,
+    keep: bool,
+}
+
+impl TempDir {
+    /// `.NAME.tmp-PID-N` beside `target`.
+    fn beside(target: &Path) -> Result<Self, GoldenError> {
+        let name = target.file_name().ok_or_else(|| {
+            io_err(
+                target,
+                std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a folder name"),
+            )
+        })?;
+        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let mut tmp = std::ffi::OsString::from(".");
+        tmp.push(name);
+        tmp.push(format!(".tmp-{}-{n}", std::process::id()));
+        let path = target.with_file_name(tmp);
+        std::fs::create_dir(&path).map_err(|e| io_err(&path, e))?;
+        Ok(Self { path, keep: false })
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if !self.keep {
+            // Best effort: nothing else can be done about a failing cleanup.
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
+/// The folder holding `path` ("." for a bare name).
+fn parent_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
+fn sync_dir(dir: &Path) -> Result<(), GoldenError> {
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| io_err(dir, e))
+}
+
+/// Write `bytes` to `path` and sync it.
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), GoldenError> {
+    use std::io::Write;
+    let mut f = File::create(path).map_err(|e| io_err(path, e))?;
+    f.write_all(bytes).map_err(|e| io_err(path, e))?;
+    f.sync_all().map_err(|e| io_err(path, e))
+}
+
+/// Atomically exchange two paths (Linux `renameat2(RENAME_EXCHANGE)`).
+/// `Ok(false)` when the platform or filesystem cannot do it.
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> std::io::Result<bool> {
+    use std::ffi::CString;
+    use std::os::unix::ffi::OsStrExt;
+    let to_c = |p: &Path| {
+        CString::new(p.as_os_str().as_bytes())
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))
+    };
+    let (ca, cb) = (to_c(a)?, to_c(b)?);
+    // SAFETY: both pointers are valid NUL-terminated strings that outlive the
+    // call; renameat2 only reads them.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        return Ok(true);
+    }
+    let e = std::io::Error::last_os_error();
+    match e.raw_os_error() {
+        Some(libc::EINVAL) | Some(libc::ENOSYS) | Some(libc::EOPNOTSUPP) => Ok(false),
+        _ => Err(e),
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_a: &Path, _b: &Path) -> std::io::Result<bool> {
+    Ok(false)
+}
+
+/// Put the complete model in `tmp` at `target`, replacing the model there.
+/// Preferred: one atomic exchange, after which `tmp` holds the old model
+/// (removed when the guard drops). Fallback: `target` → `.NAME.old-PID-N`,
+/// `tmp` → `target`, remove the old folder; between the two renames
+/// `target` is missing and [`GoldenModel::open`] names the old folder.
+fn commit_replace(tmp: &mut TempDir, target: &Path) -> Result<(), GoldenError> {
+    commit_replace_with(tmp, target, true)
+}
+
+/// [`commit_replace`], the exchange only tried when `try_exchange`.
+fn commit_replace_with(
+    tmp: &mut TempDir,
+    target: &Path,
+    try_exchange: bool,
+) -> Result<(), GoldenError> {
+    let parent = parent_of(target);
+    if try_exchange && exchange(&tmp.path, target).map_err(|e| io_err(target, e))? {
+        sync_dir(parent)?;
+        return Ok(());
+    }
+    let mut old = std::ffi::OsString::from(".");
+    old.push(target.file_name().unwrap_or_default());
+    old.push(format!(
+        ".old-{}-{}",
+        std::process::id(),
+        TEMP_COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let old = target.with_file_name(old);
+    std::fs::rename(target, &old).map_err(|e| io_err(target, e))?;
+    if let Err(e) = std::fs::rename(&tmp.path, target) {
+        // Put the old model back; if that fails too, `open` names it.
+        let _ = std::fs::rename(&old, target);
+        return Err(io_err(target, e));
+    }
+    tmp.keep = true;
+    sync_dir(parent)?;
+    std::fs::remove_dir_all(&old).map_err(|e| io_err(&old, e))
+}
+
+/// Move the complete model in `tmp` to `target`, which must not exist.
+fn commit_new(tmp: &mut TempDir, target: &Path) -> Result<(), GoldenError> {
+    if target.exists() {
+        return Err(GoldenError::Exists {
+            path: target.to_path_buf(),
+        });
+    }
+    std::fs::rename(&tmp.path, target).map_err(|e| io_err(target, e))?;
+    tmp.keep = true;
+    sync_dir(parent_of(target))
+}
+
+/// The part as the builder uses it.
+struct PartInput {
+    path: PathBuf,
+    reader: AbtfReader,
+}
+
+/// A 1-plane, 1-channel f32 ABTF header for the count and reference images.
+fn single_plane_header(frame: &AbtfHeader, metadata: Metadata) -> AbtfHeader {
+    AbtfHeader {
+        width: frame.width,
+        height: frame.height,
+        channels: 1,
+        sample_type: SampleType::F32,
+        value_scale: 1.0,
+        mm_per_px: frame.mm_per_px,
+        situations: SituationTable::new(vec![Situation::from_angles(0.0, 0.0)]),
+        metadata,
+    }
+}
+
+fn metadata_for(role: &str, frame: &AbtfHeader, part_count: usize, now: &str) -> Metadata {
+    let mut extra = serde_json::Map::new();
+    extra.insert("golden_role".into(), role.into());
+    extra.insert("golden_part_count".into(), part_count.into());
+    Metadata {
+        part_id: format!("golden-{role}"),
+        profile: frame.metadata.profile.clone(),
+        created_utc: now.to_string(),
+        rig: "golden".into(),
+        extra,
+    }
+}
+
+fn write_single(path: &Path, header: AbtfHeader, data: Vec<f32>) -> Result<(), GoldenError> {
+    let w = AbtfWriter::create(path, header)?;
+    w.write_plane(0, &data)?;
+    Ok(w.finish()?)
+}
+
+/// The absolute form of `p` when it can be resolved, else `p` as given.
+fn display_path(p: &Path) -> String {
+    std::fs::canonicalize(p)
+        .unwrap_or_else(|_| p.to_path_buf())
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// Per-worker buffers of the accumulation, one situation at a time.
+struct Work {
+    /// The plane of one part, in the part's frame.
+    img: ImageF32,
+    /// The same plane warped into the golden frame, and where it is valid.
+    warped: ImageF32,
+    valid: Vec<bool>,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+    n: Vec<u32>,
+    out_mean: Vec<f32>,
+    out_lo: Vec<f32>,
+    out_m2: Vec<f32>,
+}
+
+impl Work {
+    fn new(frame: &AbtfHeader) -> Self {
+        let pixels = frame.width as usize * frame.height as usize;
+        let spp = pixels * frame.channels as usize;
+        Self {
+            img: ImageF32::new(frame.width, frame.height, frame.channels),
+            warped: ImageF32::new(frame.width, frame.height, frame.channels),
+            valid: vec![false; pixels],
+            mean: vec![0.0; spp],
+            m2: vec![0.0; spp],
+            n: vec![0; pixels],
+            out_mean: vec![0.0; spp],
+            out_lo: vec![0.0; spp],
+            out_m2: vec![0.0; spp],
+        }
+    }
+}
+
+/// One Welford step per channel for every golden pixel of `plane` (golden
+/// frame, `ch` channels) that `valid` admits (all when `None`).
+fn fold_plane(
+    plane: &[f32],
+    valid: Option<&[bool]>,
+    ch: usize,
+    mean: &mut [f64],
+    m2: &mut [f64],
+    n: &mut [u32],
+) {
+    for (p, src) in plane.chunks_exact(ch).enumerate() {
+        if valid.is_some_and(|v| !v[p]) {
+            continue;
+        }
+        n[p] += 1;
+        let count = n[p];
+        for (c, &x) in src.iter().enumerate() {
+            let k = p * ch + c;
+            welford::push(&mut mean[k], &mut m2[k], count, f64::from(x));
+        }
+    }
+}
+
+/// How a part reaches the golden frame: `None` for the reference part of a
+/// new model (identity, no resampling), else the registration result.
+struct Placement {
+    rigid: Option<Rigid>,
+    result: Option<RegistrationResult>,
+}
+
+impl Placement {
+    fn transform(&self) -> PartTransform {
+        self.rigid.map(PartTransform::from).unwrap_or_default()
+    }
+}
+
+/// Build a new model or extend `prior` with `parts`; the result goes to
+/// `target` (`replace`: an existing model there is swapped out atomically).
+pub(crate) fn run(
+    target: &Path,
+    prior: Option<&GoldenModel>,
+    parts: &[PathBuf],
+    opts: &GoldenOptions,
+    replace: bool,
+    progress: &(dyn Fn(&GoldenProgress) + Sync),
+) -> Result<GoldenReport, GoldenError> {
+    let start = Instant::now();
+    let cancelled = || {
+        opts.cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+    };
+    if parts.is_empty() {
+        return Err(GoldenError::NoParts);
+    }
+    if prior.is_none() && target.exists() {
+        if !replace {
+            return Err(GoldenError::Exists {
+                path: target.to_path_buf(),
+            });
+        }
+        // Replacing deletes what is there: only ever a golden model.
+        super::model::read_info(target).map_err(|e| GoldenError::NotReplaceable {
+            path: target.to_path_buf(),
+            why: e.to_string(),
+        })?;
+    }
+    opts.noise
+        .validate()
+        .map_err(|why| GoldenError::Options(format!("noise model: {why}")))?;
+
+    // Open and check every part before any work.
+    let inputs: Vec<PartInput> = parts
+        .iter()
+        .map(|p| {
+            Ok(PartInput {
+                path: p.clone(),
+                reader: AbtfReader::open(p)?,
+            })
+        })
+        .collect::<Result<_, GoldenError>>()?;
+    let (frame, frame_path): (AbtfHeader, PathBuf) = match prior {
+        Some(g) => (g.header().clone(), g.dir().to_path_buf()),
+        None => (inputs[0].reader.header().clone(), inputs[0].path.clone()),
+    };
+    for part in &inputs {
+        check_compatible(&frame, &frame_path, part.reader.header(), &part.path)?;
+    }
+    if prior.is_none() && inputs.len() > u32::MAX as usize {
+        return Err(GoldenError::Options(format!(
+            "{} parts exceed the 2^32 - 1 a model can count",
+            inputs.len()
+        )));
+    }
+
+    // An extension warps with the model's own method, so that all parts
+    // are treated alike.
+    let resample = prior.map_or(opts.resample, |g| g.info().resample);
+
+    // Registration: each part's registration image (a streamed pass) is
+    // registered to the reference image and dropped, so only about one image
+    // per worker is alive at a time.
+    let total = inputs.len();
+    let done = AtomicUsize::new(0);
+    progress(&GoldenProgress::RegistrationImages { done: 0, total });
+    let note_image = || {
+        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+        progress(&GoldenProgress::RegistrationImages { done: d, total });
+    };
+    let reference: ImageF32 = match prior {
+        Some(g) => g.registration_image().clone(),
+        None => {
+            let img = registration_image(&inputs[0].reader)?;
+            note_image();
+            img
+        }
+    };
+    let placements: Vec<Placement> = inputs
+        .par_iter()
+        .enumerate()
+        .map(|(k, part)| {
+            if cancelled() {
+                return Err(GoldenError::Cancelled);
+            }
+            let placement = if prior.is_none() && k == 0 {
+                Placement {
+                    rigid: None,
+                    result: None,
+                }
+            } else {
+                let img = registration_image(&part.reader)?;
+                note_image();
+                let r = register(&reference, &img, &opts.register).map_err(|source| {
+                    GoldenError::Register {
+                        path: part.path.clone(),
+                        reference: frame_path.clone(),
+                        source,
+                    }
+                })?;
+                Placement {
+                    rigid: Some(r.golden_from_sample),
+                    result: Some(r),
+                }
+            };
+            progress(&GoldenProgress::Registered {
+                index: k,
+                path: part.path.clone(),
+                golden_from_sample: placement.transform(),
+                residual: placement.result.as_ref().map_or(0.0, |r| r.residual),
+            });
+            Ok(placement)
+        })
+        .collect::<Result<_, GoldenError>>()?;
+    let register_seconds = start.elapsed().as_secs_f64();
+
+    // Which golden pixels each part covers: the validity of its warp (the
+    // same warp as the planes', of a constant image, so the masks agree).
+    let (width, height) = (frame.width, frame.height);
+    let pixels = width as usize * height as usize;
+    let mut batch_count = vec![0u32; pixels];
+    let mut valid_fraction = Vec::with_capacity(placements.len());
+    {
+        let ones = ImageF32 {
+            width,
+            height,
+            channels: 1,
+            data: vec![1.0; pixels],
+        };
+        let mut warped = ImageF32::new(0, 0, 0);
+        let mut valid = Vec::new();
+        for (part, placement) in inputs.iter().zip(&placements) {
+            let covered = match &placement.rigid {
+                None => {
+                    valid.clear();
+                    valid.resize(pixels, true);
+                    pixels
+                }
+                Some(rigid) => warp_rigid_into(&ones, rigid, resample, &mut warped, &mut valid)
+                    .map_err(|source| GoldenError::Warp {
+                        path: part.path.clone(),
+                        source,
+                    })?,
+            };
+            for (c, &ok) in batch_count.iter_mut().zip(&valid) {
+                *c += u32::from(ok);
+            }
+            valid_fraction.push(covered as f64 / pixels as f64);
+        }
+    }
+    let prior_count: Option<&[u32]> = prior.map(|g| g.valid_count());
+    let total_count: Vec<u32> = match prior_count {
+        Some(pc) => pc
+            .iter()
+            .zip(&batch_count)
+            .map(|(&a, &b)| a.saturating_add(b))
+            .collect(),
+        None => batch_count.clone(),
+    };
+
+    // The description of the new model.
+    let now = chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true);
+    let new_parts: Vec<GoldenPart> = inputs
+        .iter()
+        .zip(&placements)
+        .zip(&valid_fraction)
+        .map(|((part, pl), &vf)| GoldenPart {
+            path: display_path(&part.path),
+            part_id: part.reader.header().metadata.part_id.clone(),
+            added_utc: now.clone(),
+            golden_from_sample: pl.transform(),
+            residual: pl.result.as_ref().map_or(0.0, |r| r.residual),
+            ncc: pl.result.as_ref().map_or(1.0, |r| r.ncc),
+            valid_fraction: vf,
+        })
+        .collect();
+    let storage_step = inputs
+        .iter()
+        .map(|p| storage_step_of(p.reader.header()))
+        .fold(0.0, f64::max);
+    let info = match prior {
+        Some(g) => {
+            let mut info = g.info().clone();
+            info.parts.extend(new_parts.iter().cloned());
+            info.part_count = info.parts.len();
+            info.updated_utc = now.clone();
+            info.noise_model.storage_step = info.noise_model.storage_step.max(storage_step);
+            info
+        }
+        None => GoldenInfo {
+            format: FORMAT.into(),
+            version: FORMAT_VERSION,
+            profile: frame.metadata.profile.clone(),
+            created_utc: now.clone(),
+            updated_utc: now.clone(),
+            part_count: new_parts.len(),
+            resample: opts.resample,
+            noise_model: super::NoiseModel {
+                storage_step: opts.noise.storage_step.max(storage_step),
+                ..opts.noise
+            },
+            parts: new_parts.clone(),
+        },
+    };
+    if u32::try_from(info.part_count).is_err() {
+        return Err(GoldenError::Options(format!(
+            "{} parts exceed the 2^32 - 1 a model can count",
+            info.part_count
+        )));
+    }
+
+    // Write everything into a temporary folder beside the target.
+    let mut tmp = TempDir::beside(target)?;
+    let part_count = info.part_count;
+    write_single(
+        &tmp.path.join(REFERENCE_FILE),
+        single_plane_header(&frame, metadata_for("reference", &frame, part_count, &now)),
+        reference.data.clone(),
+    )?;
+    write_single(
+        &tmp.path.join(COUNT_FILE),
+        single_plane_header(&frame, metadata_for("count", &frame, part_count, &now)),
+        total_count.iter().map(|&c| c as f32).collect(),
+    )?;
+    let plane_header = |role: &str| AbtfHeader {
+        sample_type: SampleType::F32,
+        value_scale: 1.0,
+        metadata: metadata_for(role, &frame, part_count, &now),
+        ..frame.clone()
+    };
+    let mean_w = AbtfWriter::create(&tmp.path.join(MEAN_FILE), plane_header("mean"))?;
+    let lo_w = AbtfWriter::create(&tmp.path.join(MEAN_LO_FILE), plane_header("mean_lo"))?;
+    let m2_w = AbtfWriter::create(&tmp.path.join(M2_FILE), plane_header("m2"))?;
+
+    let situations = frame.situations.len();
+    let planes_done = AtomicUsize::new(0);
+    progress(&GoldenProgress::Planes {
+        done: 0,
+        total: situations,
+    });
+    let accumulate_start = Instant::now();
+    (0..situations).into_par_iter().try_for_each_init(
+        || Work::new(&frame),
+        |w, i| {
+            if cancelled() {
+                return Err(GoldenError::Cancelled);
+            }
+            w.mean.fill(0.0);
+            w.m2.fill(0.0);
+            w.n.fill(0);
+            let ch = frame.channels as usize;
+            for (part, placement) in inputs.iter().zip(&placements) {
+                part.reader.read_plane_f32(i, &mut w.img.data)?;
+                match &placement.rigid {
+                    None => fold_plane(&w.img.data, None, ch, &mut w.mean, &mut w.m2, &mut w.n),
+                    Some(rigid) => {
+                        warp_rigid_into(&w.img, rigid, resample, &mut w.warped, &mut w.valid)
+                            .map_err(|source| GoldenError::Warp {
+                                path: part.path.clone(),
+                                source,
+                            })?;
+                        fold_plane(
+                            &w.warped.data,
+                            Some(&w.valid),
+                            ch,
+                            &mut w.mean,
+                            &mut w.m2,
+                            &mut w.n,
+                        );
+                    }
+                }
+            }
+            debug_assert_eq!(w.n, batch_count, "validity differs between passes");
+            if let (Some(g), Some(pc)) = (prior, prior_count) {
+                // Chan merge of the stored statistics (a) and the batch (b);
+                // the stored mean is hi + lo, carrying the f64 mean.
+                g.mean_reader().read_plane_f32(i, &mut w.out_mean)?;
+                g.mean_lo_reader().read_plane_f32(i, &mut w.out_lo)?;
+                g.m2_reader().read_plane_f32(i, &mut w.out_m2)?;
+                for k in 0..w.mean.len() {
+                    let p = k / ch;
+                    let (mean, m2) = welford::merge(
+                        pc[p],
+                        f64::from(w.out_mean[k]) + f64::from(w.out_lo[k]),
+                        f64::from(w.out_m2[k]),
+                        w.n[p],
+                        w.mean[k],
+                        w.m2[k],
+                    );
+                    w.mean[k] = mean;
+                    w.m2[k] = m2;
+                }
+            }
+            for k in 0..w.mean.len() {
+                let hi = w.mean[k] as f32;
+                w.out_mean[k] = hi;
+                w.out_lo[k] = (w.mean[k] - f64::from(hi)) as f32;
+                w.out_m2[k] = w.m2[k] as f32;
+            }
+            mean_w.write_plane(i, &w.out_mean)?;
+            lo_w.write_plane(i, &w.out_lo)?;
+            m2_w.write_plane(i, &w.out_m2)?;
+            let d = planes_done.fetch_add(1, Ordering::Relaxed) + 1;
+            progress(&GoldenProgress::Planes {
+                done: d,
+                total: situations,
+            });
+            Ok(())
+        },
+    )?;
+    mean_w.finish()?;
+    lo_w.finish()?;
+    m2_w.finish()?;
+    let accumulate_seconds = accumulate_start.elapsed().as_secs_f64();
+    let json = serde_json::to_vec_pretty(&info)
+        .map_err(|e| GoldenError::Options(format!("golden.json cannot be serialized: {e}")))?;
+    write_synced(&tmp.path.join(INFO_FILE), &json)?;
+    sync_dir(&tmp.path)?;
+    if cancelled() {
+        return Err(GoldenError::Cancelled);
+    }
+
+    progress(&GoldenProgress::Committing);
+    if prior.is_some() || (replace && target.exists()) {
+        commit_replace(&mut tmp, target)?;
+    } else {
+        commit_new(&mut tmp, target)?;
+    }
+    drop(tmp);
+
+    Ok(GoldenReport {
+        path: target.to_path_buf(),
+        part_count: info.part_count,
+        added: new_parts,
+        width,
+        height,
+        channels: frame.channels,
+        situations,
+        seconds: start.elapsed().as_secs_f64(),
+        register_seconds,
+        accumulate_seconds,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn angle_difference_wraps() {
+        assert!((angle_diff_deg(359.9999999, 0.0) - 1e-7).abs() < 1e-9);
+        assert_eq!(angle_diff_deg(90.0, 90.0), 0.0);
+        assert_eq!(angle_diff_deg(10.0, 350.0), 20.0);
+    }
+
+    #[test]
+    fn temp_dir_is_hidden_beside_the_target_and_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("G");
+        let path = {
+            let t = TempDir::beside(&target).unwrap();
+            std::fs::write(t.path.join("x"), b"1").unwrap();
+            let name = t.path.file_name().unwrap().to_string_lossy().into_owned();
+            assert!(name.starts_with(".G.tmp-"), "{name}");
+            assert_eq!(t.path.parent(), Some(dir.path()));
+            t.path.clone()
+        };
+        assert!(!path.exists(), "temporary folder left behind");
+    }
+
+    #[test]
+    fn exchange_and_fallback_replace_a_folder() {
+        for try_exchange in [true, false] {
+            let dir = tempfile::tempdir().unwrap();
+            let target = dir.path().join("G");
+            std::fs::create_dir(&target).unwrap();
+            std::fs::write(target.join("v"), b"old").unwrap();
+            let mut tmp = TempDir::beside(&target).unwrap();
+            std::fs::write(tmp.path.join("v"), b"new").unwrap();
+            commit_replace_with(&mut tmp, &target, try_exchange).unwrap();
+            drop(tmp);
+            assert_eq!(
+                std::fs::read(target.join("v")).unwrap(),
+                b"new",
+                "exchange {try_exchange}"
+            );
+            let names: Vec<_> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name())
+                .collect();
+            assert_eq!(
+                names,
+                ["G"],
+                "exchange {try_exchange}: old model or temporary left behind"
+            );
+        }
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn exchange_swaps_two_folders() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        std::fs::create_dir(&a).unwrap();
+        std::fs::create_dir(&b).unwrap();
+        std::fs::write(a.join("x"), b"a").unwrap();
+        std::fs::write(b.join("x"), b"b").unwrap();
+        // tmpfs and ext4 support the exchange; report rather than fail elsewhere.
+        if !exchange(&a, &b).unwrap() {
+            eprintln!("RENAME_EXCHANGE unsupported here; the fallback is tested above");
+            return;
+        }
+        assert_eq!(std::fs::read(a.join("x")).unwrap(), b"b");
+        assert_eq!(std::fs::read(b.join("x")).unwrap(), b"a");
+    }
+}

@@ -1,0 +1,447 @@
+//! Reading a golden model folder: `golden.json` plus five ABTF files
+//! (`docs/golden-format.md`).
+//!
+//! The statistics are stored raw (mean and M2 per pixel, channel and
+//! situation; a per-pixel count) and everything derived, the sample variance
+//! and the floored spread, is computed when a plane is read. That keeps the
+//! files exactly what an extension needs to continue the accumulation, and
+//! lets the noise floor change without touching the data.
+
+use super::noise::NoiseModel;
+use super::welford::sample_variance;
+use super::{GoldenError, io_err};
+use crate::abtf::{AbtfHeader, AbtfReader, SampleType};
+use crate::image_buf::ImageF32;
+use crate::profile::Resample;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `format` value of `golden.json`.
+pub const FORMAT: &str = "abtf-golden";
+/// The golden format version this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// The description of the model.
+pub const INFO_FILE: &str = "golden.json";
+/// Per-situation mean (f32 ABTF, the parts' situation table).
+pub const MEAN_FILE: &str = "mean.abtf";
+/// The rounding residual of the mean, `mean − f32(mean)` (f32 ABTF): with
+/// [`MEAN_FILE`] it carries the f64 mean (about 48 bits), so an extension
+/// continues from the exact mean. Only extensions read it.
+pub const MEAN_LO_FILE: &str = "mean_lo.abtf";
+/// Per-situation M2, the sum of squared deviations from the mean (f32 ABTF).
+pub const M2_FILE: &str = "m2.abtf";
+/// Per-pixel count of parts that cover the pixel (f32 ABTF, 1 plane, 1 channel).
+pub const COUNT_FILE: &str = "count.abtf";
+/// Registration image of the reference part, the golden frame (f32 ABTF,
+/// 1 plane, 1 channel).
+pub const REFERENCE_FILE: &str = "reference.abtf";
+/// Largest `golden.json` accepted (a million parts fit easily).
+const MAX_INFO_LEN: u64 = 256 << 20;
+
+/// A rigid transform as stored in `golden.json`: `golden_from_sample`, the
+/// placement of a part relative to the reference part (see
+/// `crate::inspect::Rigid` for the exact convention).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct PartTransform {
+    pub dx_px: f64,
+    pub dy_px: f64,
+    pub rotation_deg: f64,
+}
+
+/// One part of the model, as recorded in `golden.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GoldenPart {
+    /// The ABTF the part was read from (absolute where it could be resolved).
+    pub path: String,
+    /// `part_id` from the ABTF metadata.
+    pub part_id: String,
+    /// RFC 3339 UTC time the part was added to the model.
+    pub added_utc: String,
+    /// Where the part lay relative to the reference part (identity for the
+    /// reference part itself, the first of the model).
+    pub golden_from_sample: PartTransform,
+    /// Registration residual (as reported by the registration).
+    pub residual: f64,
+    /// Normalized cross-correlation of the registered images (1 for the
+    /// reference part).
+    pub ncc: f64,
+    /// Fraction of golden pixels the part covers after the warp.
+    pub valid_fraction: f64,
+}
+
+/// The contents of `golden.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GoldenInfo {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`FORMAT_VERSION`].
+    pub version: u32,
+    /// The profile of the parts (ABTF metadata `profile`).
+    pub profile: String,
+    /// RFC 3339 UTC time the model was first built.
+    pub created_utc: String,
+    /// RFC 3339 UTC time of the last build or extension.
+    pub updated_utc: String,
+    /// Number of parts, `parts.len()`.
+    pub part_count: usize,
+    /// How the parts' planes were warped into the golden frame.
+    pub resample: Resample,
+    /// The floor under the spread.
+    pub noise_model: NoiseModel,
+    /// The parts, in the order they were added; the first is the reference.
+    pub parts: Vec<GoldenPart>,
+}
+
+/// An opened golden model: lazy (planes are read from the memory-mapped
+/// ABTFs on demand), shareable across threads.
+pub struct GoldenModel {
+    dir: PathBuf,
+    info: GoldenInfo,
+    mean: AbtfReader,
+    mean_lo: AbtfReader,
+    m2: AbtfReader,
+    /// Parts covering each pixel, row-major.
+    count: Vec<u32>,
+    reference: ImageF32,
+}
+
+impl std::fmt::Debug for GoldenModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GoldenModel")
+            .field("dir", &self.dir)
+            .field("parts", &self.info.part_count)
+            .field("updated_utc", &self.info.updated_utc)
+            .finish_non_exhaustive()
+    }
+}
+
+fn invalid(path: &Path, message: impl Into<String>) -> GoldenError {
+    GoldenError::InvalidModel {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Leftover folders of an interrupted update of `dir` (`.NAME.old-*`).
+fn leftovers(dir: &Path) -> Vec<PathBuf> {
+    let (Some(parent), Some(name)) = (dir.parent(), dir.file_name()) else {
+        return Vec::new();
+    };
+    let parent = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
+    let prefix = format!(".{}.old-", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    found.sort();
+    found
+}
+
+/// Read and check `golden.json` in `dir`.
+pub(crate) fn read_info(dir: &Path) -> Result<GoldenInfo, GoldenError> {
+    let path = dir.join(INFO_FILE);
+    let len = std::fs::metadata(&path)
+        .map_err(|e| io_err(&path, e))?
+        .len();
+    if len > MAX_INFO_LEN {
+        return Err(invalid(
+            &path,
+            format!("{len} bytes, more than the {MAX_INFO_LEN}-byte limit"),
+        ));
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    let info: GoldenInfo = serde_json::from_str(&text)
+        .map_err(|e| invalid(&path, format!("not a golden model description: {e}")))?;
+    if info.format != FORMAT {
+        return Err(invalid(
+            &path,
+            format!("format = {:?} (expected {FORMAT:?})", info.format),
+        ));
+    }
+    if info.version != FORMAT_VERSION {
+        return Err(GoldenError::UnsupportedVersion {
+            path,
+            version: info.version,
+        });
+    }
+    if info.part_count == 0 || info.part_count != info.parts.len() {
+        return Err(invalid(
+            &path,
+            format!(
+                "part_count = {} but {} parts are listed (must be equal and >= 1)",
+                info.part_count,
+                info.parts.len()
+            ),
+        ));
+    }
+    if u32::try_from(info.part_count).is_err() {
+        return Err(invalid(
+            &path,
+            format!("part_count = {} exceeds 2^32 - 1", info.part_count),
+        ));
+    }
+    info.noise_model
+        .validate()
+        .map_err(|why| invalid(&path, format!("noise_model.{why}")))?;
+    Ok(info)
+}
+
+/// A single-plane, single-channel f32 ABTF of `width` × `height`.
+fn check_single_plane(r: &AbtfReader, width: u32, height: u32) -> Result<(), GoldenError> {
+    let h = r.header();
+    if h.width != width || h.height != height || h.channels != 1 || r.plane_count() != 1 {
+        return Err(invalid(
+            r.path(),
+            format!(
+                "{}x{} pixels, {} channels, {} planes (expected {width}x{height}, 1 channel, 1 plane)",
+                h.width,
+                h.height,
+                h.channels,
+                r.plane_count()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn check_f32(r: &AbtfReader) -> Result<(), GoldenError> {
+    if r.header().sample_type != SampleType::F32 {
+        return Err(invalid(
+            r.path(),
+            format!(
+                "sample type {} (golden files are f32)",
+                r.header().sample_type.name()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+impl GoldenModel {
+    /// Open the golden model folder `dir` and check that its files agree.
+    pub fn open(dir: &Path) -> Result<Self, GoldenError> {
+        if !dir.is_dir() {
+            let left = leftovers(dir);
+            if !left.is_empty() {
+                return Err(GoldenError::Interrupted {
+                    path: dir.to_path_buf(),
+                    previous: left[0].clone(),
+                });
+            }
+            return Err(GoldenError::NotFound {
+                path: dir.to_path_buf(),
+            });
+        }
+        let info = read_info(dir)?;
+        let mean = AbtfReader::open(&dir.join(MEAN_FILE))?;
+        let mean_lo = AbtfReader::open(&dir.join(MEAN_LO_FILE))?;
+        let m2 = AbtfReader::open(&dir.join(M2_FILE))?;
+        let count_r = AbtfReader::open(&dir.join(COUNT_FILE))?;
+        let reference_r = AbtfReader::open(&dir.join(REFERENCE_FILE))?;
+        check_f32(&mean)?;
+        let mh = mean.header();
+        for other in [&mean_lo, &m2] {
+            check_f32(other)?;
+            let oh = other.header();
+            if (oh.width, oh.height, oh.channels) != (mh.width, mh.height, mh.channels)
+                || oh.situations.situations() != mh.situations.situations()
+            {
+                return Err(invalid(
+                    other.path(),
+                    format!(
+                        "{}x{}x{} with {} situations does not match {} ({}x{}x{}, {} situations)",
+                        oh.width,
+                        oh.height,
+                        oh.channels,
+                        oh.situations.len(),
+                        mean.path().display(),
+                        mh.width,
+                        mh.height,
+                        mh.channels,
+                        mh.situations.len()
+                    ),
+                ));
+            }
+        }
+        check_single_plane(&count_r, mh.width, mh.height)?;
+        check_single_plane(&reference_r, mh.width, mh.height)?;
+        let parts = info.part_count as f32;
+        let mut count = Vec::with_capacity(count_r.samples_per_plane());
+        for (k, &c) in count_r.plane_f32(0)?.iter().enumerate() {
+            // Counts are small integers, exact in f32 up to 2^24.
+            if !(c >= 0.0 && c <= parts && c.fract() == 0.0) {
+                let (u, v) = (k % mh.width as usize, k / mh.width as usize);
+                return Err(invalid(
+                    count_r.path(),
+                    format!(
+                        "pixel ({u}, {v}) has count {c} (must be an integer in 0..={})",
+                        info.part_count
+                    ),
+                ));
+            }
+            count.push(c as u32);
+        }
+        let reference = ImageF32 {
+            width: mh.width,
+            height: mh.height,
+            channels: 1,
+            data: reference_r.plane_f32(0)?,
+        };
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            info,
+            mean,
+            mean_lo,
+            m2,
+            count,
+            reference,
+        })
+    }
+
+    /// The folder of the model.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Everything `golden.json` says.
+    pub fn info(&self) -> &GoldenInfo {
+        &self.info
+    }
+
+    /// Number of parts in the model.
+    pub fn count(&self) -> usize {
+        self.info.part_count
+    }
+
+    /// RFC 3339 UTC time of the last build or extension.
+    pub fn updated_utc(&self) -> &str {
+        &self.info.updated_utc
+    }
+
+    /// RFC 3339 UTC time of the first build.
+    pub fn created_utc(&self) -> &str {
+        &self.info.created_utc
+    }
+
+    /// The profile of the parts.
+    pub fn profile_name(&self) -> &str {
+        &self.info.profile
+    }
+
+    /// The parts, in the order they were added (the first is the reference).
+    pub fn parts(&self) -> &[GoldenPart] {
+        &self.info.parts
+    }
+
+    /// The noise model that floors the spread.
+    pub fn noise_model(&self) -> &NoiseModel {
+        &self.info.noise_model
+    }
+
+    /// The ABTF header of the mean: dimensions, channels, situation table
+    /// and pixel pitch of the golden frame.
+    pub fn header(&self) -> &AbtfHeader {
+        self.mean.header()
+    }
+
+    /// Samples per plane, `width * height * channels`.
+    pub fn samples_per_plane(&self) -> usize {
+        self.mean.samples_per_plane()
+    }
+
+    /// Number of situations (planes).
+    pub fn situation_count(&self) -> usize {
+        self.mean.plane_count()
+    }
+
+    /// Per pixel (row-major), how many parts cover it. Pixels near the edge
+    /// of the golden frame may be covered by fewer parts than the model has,
+    /// because a shifted part's warped image does not reach them.
+    pub fn valid_count(&self) -> &[u32] {
+        &self.count
+    }
+
+    /// The registration image of the reference part (1 channel): the image
+    /// every part of the model was registered to, and so the definition of
+    /// the golden frame. Inspection registers samples to it.
+    pub fn registration_image(&self) -> &ImageF32 {
+        &self.reference
+    }
+
+    /// The mean of situation `index` (`samples_per_plane` samples,
+    /// channels interleaved).
+    pub fn mean_plane(&self, index: usize, out: &mut [f32]) -> Result<(), GoldenError> {
+        Ok(self.mean.read_plane_f32(index, out)?)
+    }
+
+    /// The stored M2 (sum of squared deviations from the mean) of situation
+    /// `index`.
+    pub fn m2_plane(&self, index: usize, out: &mut [f32]) -> Result<(), GoldenError> {
+        Ok(self.m2.read_plane_f32(index, out)?)
+    }
+
+    /// The raw sample variance M2 / (n − 1) of situation `index`, with n the
+    /// pixel's count; 0 where fewer than two parts cover the pixel.
+    pub fn variance_plane(&self, index: usize, out: &mut [f32]) -> Result<(), GoldenError> {
+        self.m2.read_plane_f32(index, out)?;
+        let ch = self.header().channels as usize;
+        for (px, &n) in out.chunks_exact_mut(ch).zip(&self.count) {
+            for v in px {
+                *v = sample_variance(n, f64::from(*v)) as f32;
+            }
+        }
+        Ok(())
+    }
+
+    /// The spread of situation `index`: sqrt(max(sample variance, floor
+    /// variance of the mean value)), never below the noise model.
+    pub fn spread_plane(&self, index: usize, out: &mut [f32]) -> Result<(), GoldenError> {
+        let mut mean = vec![0f32; out.len()];
+        self.mean_and_spread_plane(index, &mut mean, out)
+    }
+
+    /// Mean and floored spread of situation `index` in one read of each file
+    /// (what inspection needs per situation).
+    pub fn mean_and_spread_plane(
+        &self,
+        index: usize,
+        mean: &mut [f32],
+        spread: &mut [f32],
+    ) -> Result<(), GoldenError> {
+        self.mean.read_plane_f32(index, mean)?;
+        self.m2.read_plane_f32(index, spread)?;
+        let ch = self.header().channels as usize;
+        let noise = &self.info.noise_model;
+        for ((s_px, m_px), &n) in spread
+            .chunks_exact_mut(ch)
+            .zip(mean.chunks_exact(ch))
+            .zip(&self.count)
+        {
+            for (s, &m) in s_px.iter_mut().zip(m_px) {
+                let var = sample_variance(n, f64::from(*s));
+                *s = var.max(noise.variance(f64::from(m))).sqrt() as f32;
+            }
+        }
+        Ok(())
+    }
+
+    pub(crate) fn mean_reader(&self) -> &AbtfReader {
+        &self.mean
+    }
+
+    pub(crate) fn mean_lo_reader(&self) -> &AbtfReader {
+        &self.mean_lo
+    }
+
+    pub(crate) fn m2_reader(&self) -> &AbtfReader {
+        &self.m2
+    }
+}
