@@ -1,1 +1,73 @@
-fn main() {}
+//! Build-stage benchmarks (issue 2): back-rotation throughput against a
+//! plain copy of the same pixels, measured side by side, and scan + build of
+//! `profiles/default.toml` on the virtual rig.
+//!
+//! Run: `cargo bench --bench build`. Quote medians; the machine is shared.
+
+use abtf_inspect::build::{BuildOptions, build_abtf};
+use abtf_inspect::image_buf::ImageF32;
+use abtf_inspect::profile::{Profile, Resample};
+use abtf_inspect::resample::{BackRotation, back_rotate, crop_copy};
+use abtf_inspect::rig::sim::SimRig;
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use std::hint::black_box;
+use std::time::Duration;
+
+/// A 384² camera frame with texture, as in `default.toml`.
+fn frame(w: u32, h: u32, channels: u32) -> ImageF32 {
+    let mut img = ImageF32::new(w, h, channels);
+    for (i, v) in img.data.iter_mut().enumerate() {
+        let x = (i as u32 / channels) % w;
+        let y = (i as u32 / channels) / w;
+        *v = 0.5 + 0.25 * ((x as f32 * 0.37).sin() * (y as f32 * 0.23).cos());
+    }
+    img
+}
+
+fn back_rotation(c: &mut Criterion) {
+    let mut g = c.benchmark_group("back_rotation_256");
+    g.measurement_time(Duration::from_secs(3));
+    let roi = [64, 64, 256, 256];
+    for channels in [1u32, 3] {
+        let src = frame(384, 384, channels);
+        let mut out = vec![0.0f32; 256 * 256 * channels as usize];
+        g.throughput(Throughput::Elements(256 * 256));
+        g.bench_function(BenchmarkId::new("copy", channels), |b| {
+            b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
+        });
+        for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
+            let rot = BackRotation { center_px: [191.5, 191.5], rotary_deg: 37.0, roi_px: roi };
+            g.bench_function(BenchmarkId::new(format!("{method:?}").to_lowercase(), channels), |b| {
+                b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
+fn scan_build(c: &mut Criterion) {
+    let mut g = c.benchmark_group("scan_build");
+    g.sample_size(10);
+    g.measurement_time(Duration::from_secs(30));
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["quick", "default"] {
+        let profile = Profile::builtin(name).unwrap();
+        let opts = BuildOptions {
+            sample_type: profile.acquisition.sample_type,
+            resample: profile.acquisition.resample,
+            profile_name: profile.name.clone(),
+            ..BuildOptions::default()
+        };
+        let out = dir.path().join(format!("{name}.abtf"));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let sim = SimRig::new(&profile, "BENCH", 7, vec![]).unwrap();
+                build_abtf(&sim, &opts, &out).unwrap()
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, back_rotation, scan_build);
+criterion_main!(benches);

@@ -78,7 +78,17 @@ mod defaults {
     pub const MIN_DEFECT_AREA_MM2: f64 = 0.02;
     pub const MAX_DEFECT_COUNT: i64 = 0;
     pub const MAX_DEFECT_AREA_MM2: f64 = 0.0;
+    pub const SCORE_RANK: i64 = 2;
+    pub const SATURATION_LEVEL: f64 = 0.98;
+    pub const DARK_SIGMA: f64 = 3.0;
+    pub const CLOSING_RADIUS_PX: i64 = 1;
+    pub const MAX_INVALID_FRACTION: f64 = 0.001;
 }
+
+/// Largest accepted `inspection.score_rank`.
+pub const MAX_SCORE_RANK: u32 = 8;
+/// Largest accepted `inspection.closing_radius_px`.
+pub const MAX_CLOSING_RADIUS_PX: u32 = 8;
 
 /// How the back-rotation resamples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -327,7 +337,8 @@ pub struct SimSettings {
     pub irradiance: f64,
 }
 
-/// Inspection settings; filled in by the inspection stage.
+/// Inspection settings (`[inspection]`); their use is documented in
+/// `docs/inspection.md`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct InspectionSettings {
     /// Hysteresis thresholds on the deviation score (robust z-score units).
@@ -337,6 +348,58 @@ pub struct InspectionSettings {
     /// Verdict rules.
     pub max_defect_count: u32,
     pub max_defect_area_mm2: f64,
+    /// The anomaly score of a pixel is its `score_rank`-th largest |z| over
+    /// the lighting situations (1 = the maximum; 2, the default, ignores a
+    /// single-situation outlier). 1..=[`MAX_SCORE_RANK`].
+    pub score_rank: u32,
+    /// A reading (ABTF value × `acquisition.exposure_s`) at or above this
+    /// fraction of full scale is treated as saturated. (0, 1].
+    pub saturation_level: f64,
+    /// A golden mean below this many sensor-noise σ (read noise and
+    /// quantization at zero signal) is too dark to score. ≥ 0.
+    pub dark_sigma: f64,
+    /// Radius (pixels, square structuring element) of the morphological
+    /// closing applied to the defect mask; 0 disables it.
+    /// 0..=[`MAX_CLOSING_RADIUS_PX`].
+    pub closing_radius_px: u32,
+    /// Verdict rule: fail when more than this fraction of the sample's
+    /// values are NaN or infinite (they are never scored). [0, 1].
+    pub max_invalid_fraction: f64,
+    /// Verdict rules per defect class (`[inspection.max_count_per_class]`);
+    /// a class without a limit is bounded only by `max_defect_count`.
+    pub max_count_per_class: ClassLimits,
+}
+
+/// Optional per-class defect count limits (`[inspection.max_count_per_class]`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ClassLimits {
+    pub scratch: Option<u32>,
+    pub dent: Option<u32>,
+    pub stain: Option<u32>,
+    pub coating: Option<u32>,
+    pub unknown: Option<u32>,
+}
+
+impl ClassLimits {
+    /// The class names, in report order.
+    pub const NAMES: [&'static str; 5] = ["scratch", "dent", "stain", "coating", "unknown"];
+
+    /// The limit of class `name` (one of [`Self::NAMES`]).
+    pub fn get(&self, name: &str) -> Option<u32> {
+        match name {
+            "scratch" => self.scratch,
+            "dent" => self.dent,
+            "stain" => self.stain,
+            "coating" => self.coating,
+            "unknown" => self.unknown,
+            _ => None,
+        }
+    }
+
+    /// Whether no class has a limit.
+    pub fn is_empty(&self) -> bool {
+        Self::NAMES.iter().all(|n| self.get(n).is_none())
+    }
 }
 
 /// A validated profile.
@@ -544,6 +607,34 @@ struct RawInspection {
     max_defect_count: Option<i64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     max_defect_area_mm2: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    score_rank: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    saturation_level: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    dark_sigma: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    closing_radius_px: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    max_invalid_fraction: Option<f64>,
+    // A table: last, TOML writes plain values before sub-tables.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    max_count_per_class: Option<RawClassLimits>,
+}
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawClassLimits {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scratch: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    dent: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    stain: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    coating: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    unknown: Option<i64>,
 }
 
 // ---------------------------------------------------------------------------
@@ -893,6 +984,48 @@ impl Check<'_> {
                 "must be a count ≥ 0",
             )
         })?;
+        let score_rank = raw.score_rank.unwrap_or(defaults::SCORE_RANK);
+        let score_rank = u32::try_from(score_rank)
+            .ok()
+            .filter(|r| (1..=MAX_SCORE_RANK).contains(r))
+            .ok_or_else(|| {
+                self.invalid(
+                    "inspection.score_rank",
+                    score_rank,
+                    format!("must be an integer in 1..={MAX_SCORE_RANK}"),
+                )
+            })?;
+        let closing = raw.closing_radius_px.unwrap_or(defaults::CLOSING_RADIUS_PX);
+        let closing_radius_px = u32::try_from(closing)
+            .ok()
+            .filter(|r| *r <= MAX_CLOSING_RADIUS_PX)
+            .ok_or_else(|| {
+                self.invalid(
+                    "inspection.closing_radius_px",
+                    closing,
+                    format!("must be an integer in 0..={MAX_CLOSING_RADIUS_PX}"),
+                )
+            })?;
+        let limits = raw.max_count_per_class.as_ref();
+        let class_limit = |name: &str, v: Option<i64>| -> Result<Option<u32>, ProfileError> {
+            v.map(|v| {
+                u32::try_from(v).map_err(|_| {
+                    self.invalid(
+                        format!("inspection.max_count_per_class.{name}"),
+                        v,
+                        "must be a count ≥ 0",
+                    )
+                })
+            })
+            .transpose()
+        };
+        let max_count_per_class = ClassLimits {
+            scratch: class_limit("scratch", limits.and_then(|l| l.scratch))?,
+            dent: class_limit("dent", limits.and_then(|l| l.dent))?,
+            stain: class_limit("stain", limits.and_then(|l| l.stain))?,
+            coating: class_limit("coating", limits.and_then(|l| l.coating))?,
+            unknown: class_limit("unknown", limits.and_then(|l| l.unknown))?,
+        };
         Ok(InspectionSettings {
             threshold_high,
             threshold_low,
@@ -907,6 +1040,26 @@ impl Check<'_> {
                 raw.max_defect_area_mm2
                     .unwrap_or(defaults::MAX_DEFECT_AREA_MM2),
             )?,
+            score_rank,
+            saturation_level: self.number(
+                "inspection.saturation_level",
+                raw.saturation_level.unwrap_or(defaults::SATURATION_LEVEL),
+                |x| x > 0.0 && x <= 1.0,
+                "must be a fraction of full scale in (0, 1]",
+            )?,
+            dark_sigma: self.non_negative(
+                "inspection.dark_sigma",
+                raw.dark_sigma.unwrap_or(defaults::DARK_SIGMA),
+            )?,
+            closing_radius_px,
+            max_invalid_fraction: self.number(
+                "inspection.max_invalid_fraction",
+                raw.max_invalid_fraction
+                    .unwrap_or(defaults::MAX_INVALID_FRACTION),
+                |x| (0.0..=1.0).contains(&x),
+                "must be a fraction in [0, 1]",
+            )?,
+            max_count_per_class,
         })
     }
 }
@@ -1058,6 +1211,21 @@ impl Profile {
                 min_defect_area_mm2: Some(i.min_defect_area_mm2),
                 max_defect_count: Some(i64::from(i.max_defect_count)),
                 max_defect_area_mm2: Some(i.max_defect_area_mm2),
+                score_rank: Some(i64::from(i.score_rank)),
+                saturation_level: Some(i.saturation_level),
+                dark_sigma: Some(i.dark_sigma),
+                closing_radius_px: Some(i64::from(i.closing_radius_px)),
+                max_invalid_fraction: Some(i.max_invalid_fraction),
+                max_count_per_class: (!i.max_count_per_class.is_empty()).then(|| {
+                    let l = &i.max_count_per_class;
+                    RawClassLimits {
+                        scratch: l.scratch.map(i64::from),
+                        dent: l.dent.map(i64::from),
+                        stain: l.stain.map(i64::from),
+                        coating: l.coating.map(i64::from),
+                        unknown: l.unknown.map(i64::from),
+                    }
+                }),
             },
         };
         // Every value is finite and every key a plain identifier, so the

@@ -1,0 +1,338 @@
+//! Command-line front end (DESIGN.md "Command line", contract).
+
+use abtf_inspect::abtf::{self, AbtfReader, SampleType};
+use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
+use abtf_inspect::build::{BuildOptions, BuildReport, build_abtf};
+use abtf_inspect::profile::{Profile, Resample};
+use abtf_inspect::rig::folder::{FolderRig, TeeSource};
+use abtf_inspect::rig::sim::{DefectSpec, SimRig};
+use abtf_inspect::rig::FrameSource;
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser, Debug)]
+#[command(name = "abtf-inspect", version, about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// End to end on the virtual rig.
+    Demo {
+        /// Output folder (default: reports/demo-<UTC time>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Profile to scan with.
+        #[arg(long, default_value = "default")]
+        profile: String,
+    },
+    /// Scan a part with a rig and build its ABTF.
+    Scan {
+        /// Profile file or shipped profile name (default, quick, line-512).
+        #[arg(long)]
+        profile: String,
+        /// Part id (stored in the ABTF metadata).
+        #[arg(long)]
+        part: String,
+        /// Rig: sim (virtual rig), folder:DIR (a capture folder) or command.
+        #[arg(long, default_value = "sim")]
+        rig: String,
+        /// Seed of the virtual rig (placement, drift, noise).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Defect to inject on the virtual rig, KIND[:key=val,...]; repeatable.
+        #[arg(long = "defect")]
+        defects: Vec<String>,
+        /// Also write the raw images as a capture folder.
+        #[arg(long)]
+        keep_captures: Option<PathBuf>,
+        /// Write the virtual rig's ground-truth defect mask (ABTF frame) here.
+        #[arg(long)]
+        truth: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Build an ABTF from a capture folder.
+    Build {
+        capture_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Profile for acquisition settings and geometry defaults.
+        #[arg(long)]
+        profile: Option<String>,
+        /// Override the profile's resampling.
+        #[arg(long, value_enum)]
+        resample: Option<ResampleArg>,
+        /// Override the profile's sample type.
+        #[arg(long, value_enum)]
+        sample_type: Option<SampleTypeArg>,
+    },
+    /// Learn (or extend) a golden model from good parts.
+    Golden {
+        /// The golden model folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Good parts' ABTF files; all are registered to the first.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// Add the parts to the existing model at --out instead of creating one.
+        #[arg(long)]
+        extend: bool,
+        /// Replace an existing model at --out.
+        #[arg(long, conflicts_with = "extend")]
+        replace: bool,
+        /// Profile for the noise model (default: the profile named in the first part).
+        #[arg(long)]
+        profile: Option<String>,
+    },
+    /// Header, situations, size and checksums of an ABTF file.
+    Info {
+        file: PathBuf,
+        /// Skip verifying the plane checksums.
+        #[arg(long)]
+        no_verify: bool,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum ResampleArg {
+    Nearest,
+    Bilinear,
+    Bicubic,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum SampleTypeArg {
+    U8,
+    U16,
+    F16,
+    F32,
+}
+
+impl From<ResampleArg> for Resample {
+    fn from(r: ResampleArg) -> Self {
+        match r {
+            ResampleArg::Nearest => Resample::Nearest,
+            ResampleArg::Bilinear => Resample::Bilinear,
+            ResampleArg::Bicubic => Resample::Bicubic,
+        }
+    }
+}
+
+impl From<SampleTypeArg> for SampleType {
+    fn from(s: SampleTypeArg) -> Self {
+        match s {
+            SampleTypeArg::U8 => SampleType::U8,
+            SampleTypeArg::U16 => SampleType::U16,
+            SampleTypeArg::F16 => SampleType::F16,
+            SampleTypeArg::F32 => SampleType::F32,
+        }
+    }
+}
+
+/// Outcome of a command, mapped to the exit status.
+enum Outcome {
+    Ok,
+}
+
+pub fn main_with_args(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
+    let cli = match Cli::try_parse_from(args) {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    match run(cli) {
+        Ok(Outcome::Ok) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("abtf-inspect: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<Outcome> {
+    let Some(command) = cli.command else {
+        bail!(
+            "the operator TUI is not part of this build yet; run `abtf-inspect --help` for the commands"
+        );
+    };
+    match command {
+        Command::Demo { out, profile } => demo(out, &profile),
+        Command::Scan { profile, part, rig, seed, defects, keep_captures, truth, out } => {
+            let profile = load_profile(&profile)?;
+            let report = scan(&profile, &part, &rig, seed, &defects, keep_captures.as_deref(), truth.as_deref(), &out)?;
+            print_build(&report);
+            Ok(Outcome::Ok)
+        }
+        Command::Build { capture_dir, out, profile, resample, sample_type } => {
+            let profile = profile.as_deref().map(load_profile).transpose()?;
+            let rig = FolderRig::open(&capture_dir, profile.as_ref())
+                .with_context(|| format!("cannot read capture folder {}", capture_dir.display()))?;
+            let mut opts = build_options(profile.as_ref());
+            if let Some(r) = resample {
+                opts.resample = r.into();
+            }
+            if let Some(s) = sample_type {
+                opts.sample_type = s.into();
+            }
+            let report = build_abtf(&rig, &opts, &out).with_context(|| format!("cannot build {}", out.display()))?;
+            print_build(&report);
+            Ok(Outcome::Ok)
+        }
+        Command::Golden { out, parts, extend, replace, profile } => {
+            let profile = match profile {
+                Some(p) => load_profile(&p)?,
+                None => profile_of(&parts[0])?,
+            };
+            let mut opts = GoldenOptions::from_profile(&profile);
+            opts.replace = replace;
+            let r = if extend {
+                extend_golden(&out, &parts, &opts)?
+            } else {
+                build_golden(&parts, &out, &opts)?
+            };
+            println!(
+                "golden model {}: {} parts ({} added), {} situations, {}×{}×{}, in {:.2} s",
+                r.path.display(),
+                r.part_count,
+                r.added.len(),
+                r.situations,
+                r.width,
+                r.height,
+                r.channels,
+                r.seconds
+            );
+            Ok(Outcome::Ok)
+        }
+        Command::Info { file, no_verify } => {
+            let reader = AbtfReader::open(&file)?;
+            print!("{}", abtf::describe(&reader, !no_verify));
+            Ok(Outcome::Ok)
+        }
+    }
+}
+
+/// The profile an ABTF was made with, by the name in its metadata.
+fn profile_of(abtf: &Path) -> Result<Profile> {
+    let reader = AbtfReader::open(abtf)?;
+    let name = &reader.header().metadata.profile;
+    if name.is_empty() {
+        bail!("{} names no profile; pass --profile", abtf.display());
+    }
+    Profile::resolve(name).with_context(|| format!("profile {name:?} of {} (pass --profile)", abtf.display()))
+}
+
+fn load_profile(arg: &str) -> Result<Profile> {
+    Ok(Profile::resolve(arg)?)
+}
+
+fn build_options(profile: Option<&Profile>) -> BuildOptions {
+    match profile {
+        Some(p) => BuildOptions {
+            sample_type: p.acquisition.sample_type,
+            resample: p.acquisition.resample,
+            profile_name: p.name.clone(),
+            extra_metadata: Default::default(),
+        },
+        None => BuildOptions {
+            sample_type: SampleType::F16,
+            resample: Resample::Bilinear,
+            profile_name: String::new(),
+            extra_metadata: Default::default(),
+        },
+    }
+}
+
+#[allow(clippy::too_many_arguments, reason = "one argument per scan flag")]
+fn scan(
+    profile: &Profile,
+    part: &str,
+    rig: &str,
+    seed: u64,
+    defects: &[String],
+    keep_captures: Option<&Path>,
+    truth: Option<&Path>,
+    out: &Path,
+) -> Result<BuildReport> {
+    let opts = build_options(Some(profile));
+    if rig == "sim" {
+        let defects = defects
+            .iter()
+            .map(|d| d.parse::<DefectSpec>().with_context(|| format!("invalid --defect {d:?}")))
+            .collect::<Result<Vec<_>>>()?;
+        let sim = SimRig::new(profile, part, seed, defects)?;
+        if let Some(path) = truth {
+            sim.truth_mask().save(path).with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        build_from(&sim, &opts, keep_captures, out)
+    } else if let Some(dir) = rig.strip_prefix("folder:") {
+        if !defects.is_empty() {
+            bail!("--defect only applies to the virtual rig (--rig sim)");
+        }
+        let folder = FolderRig::open(Path::new(dir), Some(profile))
+            .with_context(|| format!("cannot read capture folder {dir}"))?;
+        build_from(&folder, &opts, keep_captures, out)
+    } else if rig == "command" {
+        bail!("--rig command needs a [rig.command] profile section, which this build does not support yet");
+    } else {
+        bail!("unknown --rig {rig:?}: expected sim, folder:DIR or command");
+    }
+}
+
+fn build_from(src: &dyn FrameSource, opts: &BuildOptions, keep: Option<&Path>, out: &Path) -> Result<BuildReport> {
+    let report = match keep {
+        Some(dir) => {
+            let tee = TeeSource::new(src, dir)?;
+            let r = build_abtf(&tee, opts, out)?;
+            tee.finish()?;
+            r
+        }
+        None => build_abtf(src, opts, out)?,
+    };
+    Ok(report)
+}
+
+fn print_build(r: &BuildReport) {
+    let grid = match r.grid {
+        Some((t, p)) => format!("{t} θ × {p} φ grid"),
+        None => "scattered".to_string(),
+    };
+    println!(
+        "wrote {}: {} situations ({grid}), {}×{}×{}, {:.1} MiB in {:.2} s",
+        r.path.display(),
+        r.situations,
+        r.width,
+        r.height,
+        r.channels,
+        r.bytes as f64 / (1024.0 * 1024.0),
+        r.seconds
+    );
+}
+
+fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
+    let profile = load_profile(profile)?;
+    let dir = match out {
+        Some(d) => d,
+        None => PathBuf::from("reports").join(format!("demo-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"))),
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let part = "DEMO-1";
+    let abtf_path = dir.join(format!("{part}.abtf"));
+    let truth = dir.join(format!("{part}.truth.png"));
+    let defects = vec!["scratch:x=100,y=90,length=80,angle=30,width=1.5".to_string(), "dent:x=180,y=170,radius=10".to_string()];
+    println!("scanning virtual part {part} with profile {} ({} situations)...", profile.name, profile.situation_count());
+    let report = scan(&profile, part, "sim", 1, &defects, None, Some(&truth), &abtf_path)?;
+    print_build(&report);
+    let reader = AbtfReader::open(&abtf_path)?;
+    print!("{}", abtf::describe(&reader, true));
+    println!("ground-truth defect mask: {}", truth.display());
+    println!("(inspection against a golden model arrives with the inspection stage)");
+    Ok(Outcome::Ok)
+}

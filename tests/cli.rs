@@ -1,0 +1,138 @@
+//! The real binary, driven as the line software would: exit codes, outputs
+//! on disk and error messages naming the culprit.
+
+use abtf_inspect::abtf::AbtfReader;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run abtf-inspect")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(o.status.success(), "abtf-inspect {args:?} failed ({:?}):\n{}", o.status, text(&o));
+    text(&o)
+}
+
+/// Runs, expects exit status 2 and a message containing `needle`.
+fn fails(args: &[&str], needle: &str) {
+    let o = run(args);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "abtf-inspect {args:?} should exit 2:\n{t}");
+    assert!(t.contains(needle), "abtf-inspect {args:?}: message should name {needle:?}, got:\n{t}");
+    assert!(!t.contains("panicked"), "abtf-inspect {args:?} panicked:\n{t}");
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn plane(r: &AbtfReader, i: usize) -> Vec<f32> {
+    r.plane_f32(i).unwrap_or_else(|e| panic!("plane {i}: {e}"))
+}
+
+#[test]
+fn quick_scan_info_and_folder_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let direct = dir.path().join("q1.abtf");
+    let caps = dir.path().join("caps");
+    let truth = dir.path().join("truth.png");
+    let out = ok(&[
+        "scan", "--profile", "quick", "--part", "Q-1", "--seed", "3", "--defect",
+        "scratch:x=60,y=50,length=40,angle=30,width=1.5", "--keep-captures", s(&caps), "--truth",
+        s(&truth), "--out", s(&direct),
+    ]);
+    assert!(out.contains("80 situations (10 θ × 8 φ grid)"), "{out}");
+    let info = ok(&["info", s(&direct)]);
+    assert!(info.contains("80: 10 θ × 8 φ grid"), "{info}");
+    assert!(info.contains("80/80 planes OK"), "{info}");
+    assert!(info.contains("Q-1"), "{info}");
+    assert!(caps.join("capture.csv").is_file() && caps.join("capture.toml").is_file());
+    let mask = image::open(&truth).unwrap().to_luma8();
+    assert_eq!(mask.dimensions(), (128, 128));
+    assert!(mask.pixels().any(|p| p.0[0] == 255), "truth mask has no defect pixel");
+
+    // The direct path and the capture-folder path build the same ABTF: the
+    // folder holds the very frames the scan built from, quantized to 16 bits.
+    let rebuilt = dir.path().join("q1b.abtf");
+    ok(&["build", s(&caps), "--profile", "quick", "--out", s(&rebuilt)]);
+    let a = AbtfReader::open(&direct).unwrap();
+    let b = AbtfReader::open(&rebuilt).unwrap();
+    assert_eq!(a.header().situations, b.header().situations);
+    let exposure = 0.01f32; // quick.toml
+    let bound = 0.5 / 65535.0 / exposure + 2e-3; // 16-bit PNG step, f16 storage
+    let mut worst = (0.0f32, 0, 0);
+    for i in 0..a.plane_count() {
+        for (k, (x, y)) in plane(&a, i).iter().zip(plane(&b, i)).enumerate() {
+            let d = (x - y).abs() / x.abs().max(1.0);
+            if d > worst.0 {
+                worst = (d, i, k);
+            }
+        }
+    }
+    assert!(worst.0 <= bound, "direct vs folder: plane {} sample {} differs by {} > {bound}", worst.1, worst.2, worst.0);
+}
+
+#[test]
+fn default_scan_reports_480_situations_in_a_20_by_24_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let p1 = dir.path().join("p1.abtf");
+    ok(&["scan", "--profile", "profiles/default.toml", "--part", "P1", "--out", s(&p1)]);
+    let info = ok(&["info", s(&p1)]);
+    assert!(info.contains("480: 20 θ × 24 φ grid"), "{info}");
+    assert!(info.contains("480/480 planes OK"), "{info}");
+}
+
+#[test]
+fn builds_the_real_cat_photographs() {
+    let dir = tempfile::tempdir().unwrap();
+    let cat = dir.path().join("cat.abtf");
+    let out = ok(&["build", "samples/psm-cat", "--out", s(&cat)]);
+    assert!(out.contains("12 situations (scattered), 512×340×3"), "{out}");
+    let info = ok(&["info", s(&cat)]);
+    assert!(info.contains("12/12 planes OK"), "{info}");
+}
+
+#[test]
+fn demo_runs_end_to_end_on_the_quick_profile() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = ok(&["demo", "--profile", "quick", "--out", s(dir.path())]);
+    assert!(out.contains("DEMO-1.abtf"), "{out}");
+    assert!(dir.path().join("DEMO-1.abtf").is_file());
+}
+
+#[test]
+fn bad_input_exits_2_naming_the_culprit() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.abtf");
+    fails(&["scan", "--profile", "no-such-profile", "--part", "X", "--out", s(&out)], "no-such-profile");
+    fails(&["scan", "--profile", "quick", "--part", "X", "--defect", "crack:x=1", "--out", s(&out)], "crack");
+    fails(&["scan", "--profile", "quick", "--part", "X", "--rig", "laser", "--out", s(&out)], "laser");
+    fails(&["build", "no/such/dir", "--out", s(&out)], "no/such/dir");
+    fails(&["info", "Cargo.toml"], "Cargo.toml");
+
+    let bad = dir.path().join("bad.toml");
+    let text = std::fs::read_to_string("profiles/quick.toml").unwrap().replace("mm_per_px = 0.1", "mm_per_px = -1");
+    std::fs::write(&bad, text).unwrap();
+    fails(&["scan", "--profile", s(&bad), "--part", "X", "--out", s(&out)], "rig.mm_per_px");
+
+    // A truncated ABTF is an error, never a panic.
+    let good = dir.path().join("g.abtf");
+    ok(&["scan", "--profile", "quick", "--part", "G", "--out", s(&good)]);
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = dir.path().join("cut.abtf");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    fails(&["info", s(&cut)], "truncated");
+    assert!(!out.exists(), "a failed scan must not leave {}", out.display());
+}
