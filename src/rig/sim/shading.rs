@@ -9,6 +9,8 @@
 
 use glam::Vec3;
 use std::f32::consts::PI;
+use std::ops::{Add, Div, Mul, Sub};
+use wide::{CmpGt, f32x4};
 
 /// Roughness is clamped to this range: below it GGX becomes a delta the
 /// pixel grid cannot represent, above it the model is no longer meaningful.
@@ -75,9 +77,8 @@ impl Surfel {
     /// radiance = (albedo/π + D·G·F/(4 n·l n·v)) · n·l · E.
     #[inline(always)]
     pub fn shade(&self, l: Vec3, e: f32) -> (f32, f32) {
-        let n = self.n;
-        let (t, b) = (self.t, self.b);
-        shade_lanes(
+        let (n, t, b) = (self.n, self.t, self.b);
+        shade_lanes::<f32>(
             [n.x, n.y, n.z],
             [t.x, t.y, t.z],
             [b.x, b.y, b.z],
@@ -95,50 +96,94 @@ impl Surfel {
     }
 }
 
-/// The shading formula of [`Surfel::shade`] on plain numbers, branch-free so
-/// the row loop of [`SurfelRows::shade_row`] vectorises; the scalar and the
-/// row path evaluate the very same expression (bit-identical results).
-/// `p` = [F0, αt², αb², 1/αt², 1/αb², spec_k]; returns (kd, ks).
+/// What the shading formula needs of a number: `f32` for one pixel, `f32x4`
+/// for four at once (SSE2 on x86-64; IEEE-exact sqrt and division, so both
+/// give the same bits per lane).
+pub(crate) trait Lane:
+    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self>
+{
+    fn splat(v: f32) -> Self;
+    fn sqrt(self) -> Self;
+    fn max0(self) -> Self;
+    /// `v` where `c > 0`, else 0.
+    fn where_positive(c: Self, v: Self) -> Self;
+}
+
+impl Lane for f32 {
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    #[inline(always)]
+    fn max0(self) -> Self {
+        self.max(0.0)
+    }
+    #[inline(always)]
+    fn where_positive(c: Self, v: Self) -> Self {
+        if c > 0.0 { v } else { 0.0 }
+    }
+}
+
+impl Lane for f32x4 {
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        f32x4::splat(v)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f32x4::sqrt(self)
+    }
+    #[inline(always)]
+    fn max0(self) -> Self {
+        self.max(f32x4::ZERO)
+    }
+    #[inline(always)]
+    fn where_positive(c: Self, v: Self) -> Self {
+        c.cmp_gt(f32x4::ZERO).blend(v, f32x4::ZERO)
+    }
+}
+
+/// The shading formula of [`Surfel::shade`], branch-free and generic over
+/// [`Lane`] so one row is shaded four pixels at a time by the very same
+/// expression. `p` = [F0, αt², αb², 1/αt², 1/αb², spec_k]; returns (kd, ks).
 ///
 /// Radiance = (albedo/π + D·G·F/(4 n·l n·v)) · n·l · E, reading = π·radiance.
 /// With the unnormalised half vector hv = l + v, |hv|² = q = 2 (1 + l.z):
-/// D = q² / (π αt αb (ht² /αt² + hb²/αb² + hn²)²) with ht = hv·t etc.
+/// D = q² / (π αt αb (ht²/αt² + hb²/αb² + hn²)²) with ht = hv·t etc.
 /// (D is homogeneous of degree 0 in h); Smith G1(l) = 2 nl / (nl +
 /// √(nl² + αt² lt² + αb² lb²)); Schlick F = F0 + (1 − F0)(1 − v·h)⁵ with
-/// v·h = √((1 + l.z)/2). Light behind the facet (n·l ≤ 0) gives nothing, a
-/// half vector behind it (h·n ≤ 0) no specular.
+/// v·h = √((1 + l.z)/2). Light behind the facet (n·l ≤ 0) gives nothing
+/// (attached shadow), a half vector behind it (h·n ≤ 0) no specular.
 #[inline(always)]
-fn shade_lanes(
-    n: [f32; 3],
-    t: [f32; 3],
-    b: [f32; 3],
-    p: [f32; 6],
-    l: [f32; 3],
-    e: f32,
-) -> (f32, f32) {
+fn shade_lanes<T: Lane>(n: [T; 3], t: [T; 3], b: [T; 3], p: [T; 6], l: [T; 3], e: T) -> (T, T) {
     let [f0, at2, ab2, inv_at2, inv_ab2, spec_k] = p;
+    let one = T::splat(1.0);
+    let two = T::splat(2.0);
     let nl = n[0] * l[0] + n[1] * l[1] + n[2] * l[2];
-    let hz = l[2] + 1.0;
+    let hz = l[2] + one;
     let hn = n[0] * l[0] + n[1] * l[1] + n[2] * hz;
     let ht = t[0] * l[0] + t[1] * l[1] + t[2] * hz;
     let hb = b[0] * l[0] + b[1] * l[1] + b[2] * hz;
     let lt = t[0] * l[0] + t[1] * l[1] + t[2] * l[2];
     let lb = b[0] * l[0] + b[1] * l[1] + b[2] * l[2];
-    let q = 2.0 * hz;
+    let q = two * hz;
     let den = ht * ht * inv_at2 + hb * hb * inv_ab2 + hn * hn;
-    let g_den = nl + (nl * nl + at2 * lt * lt + ab2 * lb * lb).max(0.0).sqrt();
-    let m = 1.0 - (0.5 * hz).max(0.0).sqrt();
+    let g_den = nl + (nl * nl + at2 * lt * lt + ab2 * lb * lb).max0().sqrt();
+    let m = one - (T::splat(0.5) * hz).max0().sqrt();
     let m2 = m * m;
-    let f = f0 + (1.0 - f0) * (m2 * m2 * m);
-    let ks = spec_k * f * e * (q * q) * (2.0 * nl) / (den * den * g_den);
-    let lit = nl > 0.0;
-    let kd = if lit { nl * e } else { 0.0 };
-    let ks = if lit && hn > 0.0 { ks } else { 0.0 };
+    let f = f0 + (one - f0) * (m2 * m2 * m);
+    let ks = spec_k * f * e * (q * q) * (two * nl) / (den * den * g_den);
+    let kd = T::where_positive(nl, nl * e);
+    let ks = T::where_positive(nl, T::where_positive(hn, ks));
     (kd, ks)
 }
 
-/// Surfels of an image as structure-of-arrays, for the vectorised loop that
-/// shades one LED over a whole row.
+/// Surfels of an image as structure-of-arrays, for the loop that shades one
+/// LED over a whole row.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct SurfelRows {
     n: [Vec<f32>; 3],
@@ -179,10 +224,34 @@ impl SurfelRows {
         }
     }
 
+    /// Gather lane `i` of the surfel streams into plain arrays.
+    #[inline(always)]
+    fn gather<T: Lane>(&self, load: impl Fn(&[f32]) -> T) -> ([T; 3], [T; 3], [T; 3], [T; 6]) {
+        let v3 = |a: &[Vec<f32>; 3]| [load(&a[0]), load(&a[1]), load(&a[2])];
+        let p = &self.p;
+        (
+            v3(&self.n),
+            v3(&self.t),
+            v3(&self.b),
+            [
+                load(&p[0]),
+                load(&p[1]),
+                load(&p[2]),
+                load(&p[3]),
+                load(&p[4]),
+                load(&p[5]),
+            ],
+        )
+    }
+
     /// Shade pixels `start .. start + kd.len()` lit from `led` (camera frame,
     /// mm) with irradiance scale `e_r2` (E = e_r2 / d²); pixel i sits at
     /// (xs[i], y_mm, 0). Writes the diffuse and specular factors of
-    /// [`Surfel::shade`].
+    /// [`Surfel::shade`], bit for bit.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "one row's inputs, all plain numbers"
+    )]
     pub fn shade_row(
         &self,
         start: usize,
@@ -193,47 +262,30 @@ impl SurfelRows {
         kd: &mut [f32],
         ks: &mut [f32],
     ) {
-        let w = kd.len();
-        let r = start..start + w;
-        let (xs, ks) = (&xs[..w], &mut ks[..w]);
-        let [nx, ny, nz] = [
-            &self.n[0][r.clone()],
-            &self.n[1][r.clone()],
-            &self.n[2][r.clone()],
-        ];
-        let [tx, ty, tz] = [
-            &self.t[0][r.clone()],
-            &self.t[1][r.clone()],
-            &self.t[2][r.clone()],
-        ];
-        let [bx, by, bz] = [
-            &self.b[0][r.clone()],
-            &self.b[1][r.clone()],
-            &self.b[2][r.clone()],
-        ];
-        let [p0, p1, p2, p3, p4, p5] = [
-            &self.p[0][r.clone()],
-            &self.p[1][r.clone()],
-            &self.p[2][r.clone()],
-            &self.p[3][r.clone()],
-            &self.p[4][r.clone()],
-            &self.p[5][r],
-        ];
+        let w = kd.len().min(ks.len()).min(xs.len());
         let ly = led.y - y_mm;
         let lz = led.z - 0.0;
-        for i in 0..w {
+        let mut i = 0;
+        while i + 4 <= w {
+            let at = start + i;
+            let load4 = |v: &[f32]| f32x4::new([v[at], v[at + 1], v[at + 2], v[at + 3]]);
+            let (n, t, b, p) = self.gather(load4);
+            let lx = f32x4::splat(led.x) - f32x4::new([xs[i], xs[i + 1], xs[i + 2], xs[i + 3]]);
+            let (ly, lz) = (f32x4::splat(ly), f32x4::splat(lz));
+            let inv_d = f32x4::ONE / (lx * lx + ly * ly + lz * lz).sqrt();
+            let e = f32x4::splat(e_r2) * inv_d * inv_d;
+            let (d, s) = shade_lanes(n, t, b, p, [lx * inv_d, ly * inv_d, lz * inv_d], e);
+            kd[i..i + 4].copy_from_slice(&d.to_array());
+            ks[i..i + 4].copy_from_slice(&s.to_array());
+            i += 4;
+        }
+        for i in i..w {
+            let at = start + i;
+            let (n, t, b, p) = self.gather(|v: &[f32]| v[at]);
             let lx = led.x - xs[i];
             let inv_d = 1.0 / (lx * lx + ly * ly + lz * lz).sqrt();
-            let l = [lx * inv_d, ly * inv_d, lz * inv_d];
             let e = e_r2 * inv_d * inv_d;
-            let (d, s) = shade_lanes(
-                [nx[i], ny[i], nz[i]],
-                [tx[i], ty[i], tz[i]],
-                [bx[i], by[i], bz[i]],
-                [p0[i], p1[i], p2[i], p3[i], p4[i], p5[i]],
-                l,
-                e,
-            );
+            let (d, s) = shade_lanes(n, t, b, p, [lx * inv_d, ly * inv_d, lz * inv_d], e);
             kd[i] = d;
             ks[i] = s;
         }
@@ -297,6 +349,38 @@ mod tests {
             }
             let floor = if at.max(ab) < 0.2 { 0.9 } else { 0.6 };
             assert!(sum <= 1.01 && sum > floor, "αt {at} αb {ab}: albedo {sum}");
+        }
+    }
+
+    #[test]
+    fn row_shading_matches_the_scalar_path_bit_for_bit() {
+        // Seven pixels: one SIMD block of four and a scalar tail of three,
+        // with normals tilted every way (some facets facing away).
+        let mut rows = SurfelRows::with_capacity(7);
+        let mut surfels = Vec::new();
+        for i in 0..7 {
+            let a = i as f32 * 0.9;
+            let n = Vec3::new(0.6 * a.cos(), 0.6 * a.sin(), 0.8).normalize();
+            let s = Surfel::new(
+                n,
+                Vec3::new(a.sin(), a.cos(), 0.0),
+                [0.3; 3],
+                0.05 + 0.05 * i as f32,
+                0.3,
+                0.5,
+            );
+            rows.push(&s);
+            surfels.push(s);
+        }
+        let xs: Vec<f32> = (0..7).map(|i| -3.0 + i as f32).collect();
+        let led = Vec3::new(190.0, 10.0, 40.0);
+        let (mut kd, mut ks) = (vec![0.0; 7], vec![0.0; 7]);
+        rows.shade_row(0, &xs, 1.5, led, 2.0e4, &mut kd, &mut ks);
+        for i in 0..7 {
+            let lv = led - Vec3::new(xs[i], 1.5, 0.0);
+            let inv_d = 1.0 / lv.length_squared().sqrt();
+            let want = surfels[i].shade(lv * inv_d, 2.0e4 * inv_d * inv_d);
+            assert_eq!((kd[i], ks[i]), want, "pixel {i}");
         }
     }
 

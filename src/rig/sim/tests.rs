@@ -445,18 +445,30 @@ fn stain_shows_in_diffuse_light() {
     );
 }
 
+/// User + system CPU seconds of this process (Linux; 0 elsewhere), so the
+/// timing below means something on a machine shared with other jobs.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are the
+    // 12th and 13th of those, in clock ticks (100 per second on Linux).
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
 /// Timing of a full default scan's frames (480 × 384²); run with
 /// `cargo test --release --lib rig::sim::tests::time_default -- --ignored --nocapture`.
 #[test]
 #[ignore = "timing, not a test; run in release"]
 fn time_default_scan() {
-    let mut p = Profile::builtin("default").expect("default profile");
-    if std::env::var_os("SIM_NO_NOISE").is_some() {
-        p.sim.noise = false;
-    }
+    let p = Profile::builtin("default").expect("default profile");
     let t0 = std::time::Instant::now();
     let r = SimRig::new(&p, "bench", 1, vec!["scratch".parse().unwrap()]).unwrap();
     let t_new = t0.elapsed();
+    let cpu0 = cpu_seconds();
     let t1 = std::time::Instant::now();
     let n = r.frames().len();
     let total: f64 = (0..n)
@@ -471,6 +483,7 @@ fn time_default_scan() {
         })
         .sum();
     let t_load = t1.elapsed();
+    let cpu_load = cpu_seconds() - cpu0;
     let t2 = std::time::Instant::now();
     let m = r.build_rotary_map(0);
     let t_map = t2.elapsed();
@@ -499,7 +512,7 @@ fn time_default_scan() {
     let _ = r.render_ideal_plane((5, 3));
     let t_ideal = t3.elapsed();
     println!(
-        "default: new {:.3} s, {n} frames {:.3} s ({:.2} ms/frame, {} threads), one rotary map {:.1} ms ({} supersampled px), one ideal plane {:.1} ms, checksum {total:.1}",
+        "default: new {:.3} s, {n} frames {:.3} s wall, {cpu_load:.2} s CPU ({:.2} ms/frame, {} threads), one rotary map {:.1} ms ({} supersampled px), one ideal plane {:.1} ms, checksum {total:.1}",
         t_new.as_secs_f64(),
         t_load.as_secs_f64(),
         t_load.as_secs_f64() * 1e3 / n as f64,
