@@ -263,11 +263,29 @@ fn scan(
 ) -> Result<BuildReport> {
     let opts = build_options(Some(profile));
     if rig == "sim" {
+        let defect_args = defects;
         let defects = defects
             .iter()
             .map(|d| d.parse::<DefectSpec>().with_context(|| format!("invalid --defect {d:?}")))
             .collect::<Result<Vec<_>>>()?;
-        let sim = SimRig::new(profile, part, seed, defects)?;
+        let specs = defects;
+        let sim = SimRig::new(profile, part, seed, specs)?;
+        let placement = sim.placement();
+        let mut opts = opts;
+        opts.extra_metadata.insert(
+            "sim".into(),
+            serde_json::json!({
+                "seed": seed,
+                "material": profile.sim.material,
+                "material_seed": sim.material_seed(),
+                "placement": {
+                    "dx_px": placement.dx_px,
+                    "dy_px": placement.dy_px,
+                    "rotation_deg": placement.rotation_deg,
+                },
+                "defects": defect_args,
+            }),
+        );
         if let Some(path) = truth {
             sim.truth_mask().save(path).with_context(|| format!("cannot write {}", path.display()))?;
         }
