@@ -1403,6 +1403,56 @@ threshold_low = 3.0
     }
 
     #[test]
+    fn inspection_keys_of_compare() {
+        let p = parse(BASE).expect("valid");
+        let i = &p.inspection;
+        assert_eq!(
+            (i.score_rank, i.saturation_level, i.dark_sigma),
+            (2, 0.98, 3.0)
+        );
+        assert_eq!((i.closing_radius_px, i.max_invalid_fraction), (1, 0.001));
+        assert!(i.max_count_per_class.is_empty());
+        let text = format!(
+            "{BASE}score_rank = 1\nsaturation_level = 0.9\ndark_sigma = 0\nclosing_radius_px = 0\n\
+             max_invalid_fraction = 0.5\n[inspection.max_count_per_class]\nscratch = 0\nstain = 3\n"
+        );
+        let p = parse(&text).expect("valid");
+        let i = &p.inspection;
+        assert_eq!((i.score_rank, i.closing_radius_px), (1, 0));
+        assert_eq!(
+            (i.saturation_level, i.dark_sigma, i.max_invalid_fraction),
+            (0.9, 0.0, 0.5)
+        );
+        assert_eq!(i.max_count_per_class.get("scratch"), Some(0));
+        assert_eq!(i.max_count_per_class.get("stain"), Some(3));
+        assert_eq!(i.max_count_per_class.get("dent"), None);
+        assert_eq!(parse(&p.to_toml_string()).expect("round trip"), p);
+        for (line, key) in [
+            ("score_rank = 0", "inspection.score_rank"),
+            ("score_rank = 9", "inspection.score_rank"),
+            ("saturation_level = 1.5", "inspection.saturation_level"),
+            ("dark_sigma = -1", "inspection.dark_sigma"),
+            ("closing_radius_px = 20", "inspection.closing_radius_px"),
+            (
+                "max_invalid_fraction = 2",
+                "inspection.max_invalid_fraction",
+            ),
+            (
+                "[inspection.max_count_per_class]\ndent = -1",
+                "inspection.max_count_per_class.dent",
+            ),
+        ] {
+            invalid_key(&format!("{BASE}{line}\n"), key);
+        }
+        assert!(matches!(
+            parse(&format!(
+                "{BASE}[inspection.max_count_per_class]\nscratches = 1\n"
+            )),
+            Err(ProfileError::Parse { .. })
+        ));
+    }
+
+    #[test]
     fn round_trips_through_toml() {
         for name in BUILTIN_NAMES {
             let p = Profile::builtin(name).expect("builtin");

@@ -12,3 +12,15 @@ pub use register::{
     RegisterError, RegisterOptions, RegistrationResult, Representation, Rigid, register,
     warp_rigid, warp_rigid_into,
 };
+
+pub mod compare;
+pub mod defects;
+pub mod deviation;
+pub mod normalize;
+pub mod output;
+pub mod planes;
+pub mod verdict;
+
+pub use compare::{CompareError, CompareOptions, CompareResult, compare};
+pub use defects::{Defect, DefectClass};
+pub use verdict::Verdict;

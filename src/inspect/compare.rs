@@ -1,0 +1,848 @@
+//! `compare`: inspect one part's ABTF against a golden model, end to end.
+//!
+//! Stages, and why they are shaped this way (details in
+//! `docs/inspection.md`):
+//!
+//! 1. **Open and check.** Golden and sample must have the same size,
+//!    channels, situation table (θ, φ within 1e-6°) and pixel pitch, or no
+//!    pixel of one means anything for the other: that is an error. A
+//!    different profile *name* is only a warning (the geometry checks are what
+//!    make the comparison valid), recorded in `summary.json`.
+//! 2. **Register** the sample's registration image (mean over situations;
+//!    non-finite pixels masked) to the golden's. A failure (wrong part, empty
+//!    turntable, out of range) is [`CompareError::Registration`], never a
+//!    transform that would turn into a flood of false defects.
+//! 3. **Score** (first streamed pass, situations in parallel chunks, one
+//!    accumulator per worker): per situation read and decode the sample
+//!    plane, warp it into the golden frame, read the golden mean and
+//!    spread, estimate the situation's gain ([`super::normalize`]), and fold
+//!    the signed z of every pixel into per-pixel and per-situation
+//!    aggregates ([`super::deviation`]). No plane outlives its iteration.
+//! 4. **Segment** the anomaly map (per pixel the `score_rank`-th largest |z|)
+//!    into defects ([`super::defects`]).
+//! 5. **Angular responses** (second pass, defect pixels only): per situation
+//!    the mean z, mean |z| and dipole over each defect, from the stored
+//!    bytes of the planes (checksummed again, but not decoded or warped as a
+//!    whole), which classify the defect and tell where it shows most.
+//! 6. **Verdict** from the profile's rules ([`super::verdict`]) and the
+//!    **outputs** of the DESIGN.md contract ([`super::output`]).
+
+use super::defects::{self, Defect, DefectClass, ResponseSample};
+use super::deviation::{
+    PixelAccum, PointWarp, ScoreLimits, SituationScore, SpreadModel, pixel_z, score_plane,
+};
+use super::normalize::estimate_gain;
+use super::output::{self, SummaryContext};
+use super::planes::{PlaneView, registration_image_checked};
+use super::verdict::{self, RuleOutcome, Verdict};
+use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register, warp_rigid_into};
+use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
+use crate::golden::{GoldenError, GoldenModel};
+use crate::image_buf::ImageF32;
+use crate::profile::{Profile, Resample};
+use crate::resample::ResampleError;
+use image::GrayImage;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// θ and φ of two situations are the same within this (degrees).
+pub const ANGLE_TOL_DEG: f64 = 1e-6;
+/// Relative tolerance on the pixel pitch of golden and sample.
+pub const MM_PER_PX_REL_TOL: f64 = 1e-6;
+/// A situation whose gain lies outside [1 / this, this] is not scored: no
+/// LED drift or exposure error does that, a failed LED or a broken frame
+/// does, and scoring it would amplify noise (or hide everything).
+pub const MAX_GAIN_FACTOR: f64 = 2.0;
+/// Stored anomaly value = round(score × this), clamped to 65535: 0.01 z
+/// resolution up to a score of 655.35.
+pub const ANOMALY_SCALE: f64 = 100.0;
+
+/// How to compare.
+#[derive(Debug, Clone, Default)]
+pub struct CompareOptions {
+    /// Registration of the sample to the golden's registration image.
+    pub register: RegisterOptions,
+    /// How sample planes are warped into the golden frame; `None` (default):
+    /// the method the golden model was built with.
+    pub resample: Option<Resample>,
+    /// Set it to stop early; the call then fails with
+    /// [`CompareError::Cancelled`] and writes nothing.
+    pub cancel: Option<Arc<AtomicBool>>,
+}
+
+impl CompareOptions {
+    /// Options for parts scanned with `profile`: the registration search
+    /// covers two placements at opposite extremes of the profile's placement
+    /// tolerance (`sim.placement_shift_px`, `sim.placement_rotation_deg`;
+    /// golden reference and sample are each placed within it), with a margin,
+    /// and never less than the registration defaults.
+    pub fn from_profile(profile: &Profile) -> Self {
+        let d = RegisterOptions::default();
+        let register = RegisterOptions {
+            max_shift_px: d
+                .max_shift_px
+                .max(2.0 * profile.sim.placement_shift_px + 4.0),
+            max_rotation_deg: d
+                .max_rotation_deg
+                .max(2.0 * profile.sim.placement_rotation_deg + 1.0)
+                .min(45.0),
+            ..d
+        };
+        Self {
+            register,
+            ..Self::default()
+        }
+    }
+}
+
+/// Wall time of each stage, seconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Timings {
+    pub open_s: f64,
+    pub registration_image_s: f64,
+    pub register_s: f64,
+    pub deviation_s: f64,
+    pub segment_s: f64,
+    pub response_s: f64,
+    pub write_s: f64,
+    pub total_s: f64,
+}
+
+/// What could not be scored, in (pixel, situation) pairs unless named
+/// otherwise.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Unreliable {
+    /// Pixels × situations of the golden frame.
+    pub total: u64,
+    pub scored: u64,
+    pub outside: u64,
+    pub non_finite: u64,
+    pub saturated: u64,
+    pub dark: u64,
+    /// Pairs in situations that were not scored for an implausible gain.
+    pub rejected: u64,
+    /// Situations (plane indices) not scored for an implausible gain.
+    pub rejected_situations: Vec<usize>,
+    /// Golden pixels scored in no situation at all (outside the sample,
+    /// always dark or saturated): nothing is known about them.
+    pub unscored_px: u64,
+    /// Stored sample values (pixels × channels × situations) that are NaN
+    /// or infinite.
+    pub non_finite_values: u64,
+    /// Stored sample values in all.
+    pub sample_values: u64,
+    /// (non-finite values + values of rejected situations) / sample values:
+    /// what the `max_invalid_fraction` rule checks.
+    pub invalid_fraction: f64,
+}
+
+/// One situation's results.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SituationResult {
+    pub theta_deg: f64,
+    pub phi_deg: f64,
+    pub score: SituationScore,
+}
+
+/// Everything `compare` found; also written to the output folder.
+#[derive(Debug, Clone)]
+pub struct CompareResult {
+    pub verdict: Verdict,
+    /// Every rule with its limit and value (the failed ones decide).
+    pub rules: Vec<RuleOutcome>,
+    /// In order of decreasing peak score (ids 1, 2, ...).
+    pub defects: Vec<Defect>,
+    pub registration: RegistrationResult,
+    pub timings: Timings,
+    /// In the golden's plane order.
+    pub situations: Vec<SituationResult>,
+    pub unreliable: Unreliable,
+    /// Per-pixel anomaly score (1 channel, golden frame).
+    pub anomaly: ImageF32,
+    /// Defect mask, 255 = defect (golden frame).
+    pub mask: GrayImage,
+    /// Stored anomaly value = score × this.
+    pub anomaly_scale: f64,
+    /// Things worth knowing that did not stop the comparison.
+    pub warnings: Vec<String>,
+    /// Where the results were written.
+    pub out_dir: PathBuf,
+}
+
+impl CompareResult {
+    /// Number of defects of `class`.
+    pub fn count(&self, class: DefectClass) -> usize {
+        self.defects.iter().filter(|d| d.class == class).count()
+    }
+}
+
+/// Why a comparison could not be made; names the file or value at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum CompareError {
+    #[error("{0}")]
+    Golden(#[from] GoldenError),
+    #[error("{0}")]
+    Sample(#[from] AbtfError),
+    #[error("{sample}: cannot be compared with golden model {golden}: {what}")]
+    Incompatible {
+        sample: PathBuf,
+        golden: PathBuf,
+        what: String,
+    },
+    #[error("{sample}: {source} (golden model {golden})")]
+    Registration {
+        sample: PathBuf,
+        golden: PathBuf,
+        source: RegisterError,
+    },
+    #[error("{sample}: warping into the golden frame failed: {source}")]
+    Warp {
+        sample: PathBuf,
+        source: ResampleError,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: cannot encode image: {message}")]
+    Image { path: PathBuf, message: String },
+    #[error("cancelled; nothing was written")]
+    Cancelled,
+}
+
+/// Inspect `sample` against the golden model in `golden_dir` with the
+/// inspection settings of `profile`, and write the results of DESIGN.md
+/// ("Inspection results") into `out_dir` (created if missing).
+pub fn compare(
+    golden_dir: &Path,
+    sample: &Path,
+    profile: &Profile,
+    out_dir: &Path,
+    opts: &CompareOptions,
+) -> Result<CompareResult, CompareError> {
+    let t_start = Instant::now();
+    let mut timings = Timings::default();
+    let mut warnings = Vec::new();
+    let settings = &profile.inspection;
+    let cancelled = || {
+        opts.cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+    };
+
+    // 1. Open and check.
+    let golden = GoldenModel::open(golden_dir)?;
+    let reader = AbtfReader::open(sample)?;
+    check_compatible(&golden, golden_dir, &reader, sample)?;
+    collect_warnings(&golden, &reader, profile, &mut warnings);
+    let gh = golden.header();
+    let (width, height, ch) = (gh.width, gh.height, gh.channels as usize);
+    let pixels = width as usize * height as usize;
+    let n_sit = golden.situation_count();
+    let method = opts.resample.unwrap_or(golden.info().resample);
+    timings.open_s = t_start.elapsed().as_secs_f64();
+
+    // 2. Register.
+    let t = Instant::now();
+    let (sample_reg, _) = registration_image_checked(&reader)?;
+    timings.registration_image_s = t.elapsed().as_secs_f64();
+    if cancelled() {
+        return Err(CompareError::Cancelled);
+    }
+    let t = Instant::now();
+    let registration =
+        register(golden.registration_image(), &sample_reg, &opts.register).map_err(|source| {
+            CompareError::Registration {
+                sample: sample.to_path_buf(),
+                golden: golden_dir.to_path_buf(),
+                source,
+            }
+        })?;
+    drop(sample_reg);
+    timings.register_s = t.elapsed().as_secs_f64();
+    let gfs = registration.golden_from_sample;
+    rotation_warning(&golden, &gfs, &mut warnings);
+
+    // 3. Score.
+    let t = Instant::now();
+    let exposure = profile.acquisition.exposure_s;
+    let noise = *golden.noise_model();
+    let lim = ScoreLimits {
+        saturated: (settings.saturation_level / exposure) as f32,
+        dark: (settings.dark_sigma * noise.sensor_variance(0.0).sqrt()) as f32,
+    };
+    let low = settings.threshold_low as f32;
+    let rank = settings.score_rank as usize;
+    let inside = coverage(width, height, &gfs, method).map_err(|source| CompareError::Warp {
+        sample: sample.to_path_buf(),
+        source,
+    })?;
+    let spread_model = SpreadModel::new(golden.valid_count(), width, height, ch, noise);
+    let threads = rayon::current_num_threads().max(1);
+    let chunk = n_sit.div_ceil(threads).max(1);
+    let starts: Vec<usize> = (0..n_sit).step_by(chunk).collect();
+    let parts: Vec<(PixelAccum, Vec<SituationScore>)> = starts
+        .par_iter()
+        .map(|&start| {
+            let end = (start + chunk).min(n_sit);
+            let mut acc = PixelAccum::new(pixels, rank);
+            let mut stats = Vec::with_capacity(end - start);
+            let spp = reader.samples_per_plane();
+            let mut src = ImageF32::new(width, height, ch as u32);
+            let mut warped = ImageF32::new(0, 0, 0);
+            let mut valid = Vec::new();
+            let mut mean = vec![0f32; spp];
+            let mut m2 = vec![0f32; spp];
+            let mut spread = vec![0f32; spp];
+            let mut scratch = Vec::new();
+            let mut sat = Vec::new();
+            for i in start..end {
+                if cancelled() {
+                    return Err(CompareError::Cancelled);
+                }
+                let mut st = SituationScore {
+                    non_finite_values: PlaneView::open(&reader, i)?.decode_into(&mut src.data),
+                    ..SituationScore::default()
+                };
+                warp_rigid_into(&src, &gfs, method, &mut warped, &mut valid).map_err(|source| {
+                    CompareError::Warp {
+                        sample: sample.to_path_buf(),
+                        source,
+                    }
+                })?;
+                golden.mean_plane(i, &mut mean)?;
+                golden.m2_plane(i, &mut m2)?;
+                spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                let g = estimate_gain(
+                    &warped.data,
+                    &mean,
+                    &valid,
+                    ch,
+                    lim.dark,
+                    lim.saturated,
+                    &mut scratch,
+                );
+                st.gain = g.gain;
+                st.gain_samples = g.samples;
+                st.rejected = !(g.gain >= 1.0 / MAX_GAIN_FACTOR && g.gain <= MAX_GAIN_FACTOR);
+                if !st.rejected {
+                    score_plane(
+                        i as u32,
+                        &warped.data,
+                        &valid,
+                        &inside,
+                        &mean,
+                        &spread,
+                        ch,
+                        (1.0 / g.gain) as f32,
+                        &lim,
+                        low,
+                        &mut acc,
+                        &mut st,
+                    );
+                }
+                stats.push(st);
+            }
+            Ok((acc, stats))
+        })
+        .collect::<Result<_, CompareError>>()?;
+    let mut stats = Vec::with_capacity(n_sit);
+    let mut acc: Option<PixelAccum> = None;
+    for (a, s) in parts {
+        stats.extend(s);
+        match acc.as_mut() {
+            None => acc = Some(a),
+            Some(x) => x.merge(&a),
+        }
+    }
+    let acc = acc.unwrap_or_else(|| PixelAccum::new(pixels, rank));
+    let scores = acc.scores();
+    timings.deviation_s = t.elapsed().as_secs_f64();
+
+    // 4. Segment.
+    let t = Instant::now();
+    let mm_per_px = gh.mm_per_px;
+    let px_area_mm2 = mm_per_px * mm_per_px;
+    let min_area_px = if px_area_mm2 > 0.0 {
+        settings.min_defect_area_mm2 / px_area_mm2
+    } else {
+        0.0
+    };
+    let seg = defects::segment(
+        &scores,
+        width,
+        height,
+        settings.threshold_high as f32,
+        low,
+        settings.closing_radius_px,
+        min_area_px,
+    );
+    timings.segment_s = t.elapsed().as_secs_f64();
+    if cancelled() {
+        return Err(CompareError::Cancelled);
+    }
+
+    // 5. Angular responses of the defects.
+    let t = Instant::now();
+    let table = gh.situations.situations();
+    let responses = angular_responses(
+        &golden,
+        &reader,
+        &spread_model,
+        &seg.regions,
+        &gfs,
+        method,
+        &lim,
+        low,
+        &stats,
+    )?;
+    let mut found: Vec<Defect> = seg
+        .regions
+        .iter()
+        .zip(responses)
+        .map(|(region, response)| {
+            let (peak, sum) = region.pixels.iter().fold((0f32, 0f64), |(p, s), &i| {
+                let v = scores[i as usize];
+                (p.max(v), s + f64::from(v))
+            });
+            let situation = response
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.scored_px > 0)
+                .max_by(|a, b| a.1.mean_abs_z.total_cmp(&b.1.mean_abs_z))
+                .map_or(0, |(i, _)| i);
+            let features = defects::features(region, &response, low);
+            let [x, y, w, h] = region.bbox;
+            Defect {
+                id: 0,
+                x,
+                y,
+                width: w,
+                height: h,
+                area_px: region.area_px() as u64,
+                area_mm2: region.area_px() as f64 * px_area_mm2,
+                centroid_x: region.centroid[0],
+                centroid_y: region.centroid[1],
+                peak_score: peak,
+                mean_score: (sum / region.area_px().max(1) as f64) as f32,
+                situation,
+                theta_deg: table.get(situation).map_or(0.0, |s| s.theta_deg),
+                phi_deg: table.get(situation).map_or(0.0, |s| s.phi_deg),
+                class: defects::classify(&features, settings.threshold_low),
+                features,
+                response,
+                pixels: region.pixels.clone(),
+            }
+        })
+        .collect();
+    found.sort_by(|a, b| {
+        b.peak_score
+            .total_cmp(&a.peak_score)
+            .then(a.pixels.first().cmp(&b.pixels.first()))
+    });
+    for (k, d) in found.iter_mut().enumerate() {
+        d.id = k as u32 + 1;
+    }
+    let mut situations: Vec<SituationResult> = stats
+        .into_iter()
+        .zip(table)
+        .map(|(score, s)| SituationResult {
+            theta_deg: s.theta_deg,
+            phi_deg: s.phi_deg,
+            score,
+        })
+        .collect();
+    for d in &found {
+        for (s, r) in situations.iter_mut().zip(&d.response) {
+            s.score.defect_px += u64::from(r.over_low_px);
+        }
+    }
+    timings.response_s = t.elapsed().as_secs_f64();
+
+    // 6. Verdict and outputs.
+    let unreliable = unreliable_counts(&situations, &acc, pixels, ch);
+    if unreliable.non_finite_values > 0 {
+        warnings.push(format!(
+            "{}: {} stored values are NaN or infinite; they were not scored",
+            sample.display(),
+            unreliable.non_finite_values
+        ));
+    }
+    if !unreliable.rejected_situations.is_empty() {
+        warnings.push(format!(
+            "{} situations were not scored: their gain lies outside [{}, {}] (failed LED or broken frame?): planes {:?}",
+            unreliable.rejected_situations.len(),
+            1.0 / MAX_GAIN_FACTOR,
+            MAX_GAIN_FACTOR,
+            unreliable.rejected_situations
+        ));
+    }
+    let (verdict, rules) = verdict::evaluate(&found, settings, unreliable.invalid_fraction);
+    let anomaly = ImageF32 {
+        width,
+        height,
+        channels: 1,
+        data: scores,
+    };
+    let mut result = CompareResult {
+        verdict,
+        rules,
+        defects: found,
+        registration,
+        timings,
+        situations,
+        unreliable,
+        anomaly,
+        mask: seg.mask,
+        anomaly_scale: ANOMALY_SCALE,
+        warnings,
+        out_dir: out_dir.to_path_buf(),
+    };
+    if cancelled() {
+        return Err(CompareError::Cancelled);
+    }
+    let t = Instant::now();
+    let ctx = SummaryContext {
+        golden_dir,
+        golden: &golden,
+        sample_path: sample,
+        sample: reader.header(),
+        profile,
+        mm_per_px,
+        resample: method,
+    };
+    // Timings are final except for writing, which is measured around it.
+    result.timings.total_s = t_start.elapsed().as_secs_f64();
+    output::write_results(out_dir, &result, &ctx, t)?;
+    result.timings.write_s = t.elapsed().as_secs_f64();
+    result.timings.total_s = t_start.elapsed().as_secs_f64();
+    Ok(result)
+}
+
+/// Golden pixels whose source lies inside the sample (the warp's geometry,
+/// the same for every situation).
+fn coverage(
+    width: u32,
+    height: u32,
+    gfs: &Rigid,
+    method: Resample,
+) -> Result<Vec<bool>, ResampleError> {
+    let ones = ImageF32 {
+        width,
+        height,
+        channels: 1,
+        data: vec![1.0; width as usize * height as usize],
+    };
+    let mut out = ImageF32::new(0, 0, 0);
+    let mut valid = Vec::new();
+    warp_rigid_into(&ones, gfs, method, &mut out, &mut valid)?;
+    Ok(valid)
+}
+
+fn angle_diff_deg(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(360.0);
+    d.min(360.0 - d)
+}
+
+fn check_compatible(
+    golden: &GoldenModel,
+    golden_dir: &Path,
+    reader: &AbtfReader,
+    sample: &Path,
+) -> Result<(), CompareError> {
+    let differs = |what: String| {
+        Err(CompareError::Incompatible {
+            sample: sample.to_path_buf(),
+            golden: golden_dir.to_path_buf(),
+            what,
+        })
+    };
+    let (g, s) = (golden.header(), reader.header());
+    if (g.width, g.height) != (s.width, s.height) {
+        return differs(format!(
+            "size {}x{} pixels, the golden model has {}x{}",
+            s.width, s.height, g.width, g.height
+        ));
+    }
+    if g.channels != s.channels {
+        return differs(format!(
+            "{} channels, the golden model has {}",
+            s.channels, g.channels
+        ));
+    }
+    if s.channels as usize > MAX_CHANNELS as usize {
+        return differs(format!("{} channels (at most {MAX_CHANNELS})", s.channels));
+    }
+    let (a, b) = (s.situations.situations(), g.situations.situations());
+    if a.len() != b.len() {
+        return differs(format!(
+            "{} lighting situations, the golden model has {}",
+            a.len(),
+            b.len()
+        ));
+    }
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        if (x.theta_deg - y.theta_deg).abs() > ANGLE_TOL_DEG
+            || angle_diff_deg(x.phi_deg, y.phi_deg) > ANGLE_TOL_DEG
+        {
+            return differs(format!(
+                "situation {i} is (theta {}, phi {}) deg, the golden model has (theta {}, phi {}) deg",
+                x.theta_deg, x.phi_deg, y.theta_deg, y.phi_deg
+            ));
+        }
+    }
+    let rel = (s.mm_per_px - g.mm_per_px).abs() / g.mm_per_px.abs().max(f64::MIN_POSITIVE);
+    if rel.is_nan() || rel > MM_PER_PX_REL_TOL {
+        return differs(format!(
+            "pixel pitch {} mm/px, the golden model has {}",
+            s.mm_per_px, g.mm_per_px
+        ));
+    }
+    Ok(())
+}
+
+fn collect_warnings(
+    golden: &GoldenModel,
+    reader: &AbtfReader,
+    profile: &Profile,
+    warnings: &mut Vec<String>,
+) {
+    let sample_profile = &reader.header().metadata.profile;
+    if sample_profile != golden.profile_name() {
+        warnings.push(format!(
+            "{}: scanned with profile {sample_profile:?}, the golden model with {:?}",
+            reader.path().display(),
+            golden.profile_name()
+        ));
+    }
+    if profile.name != golden.profile_name() {
+        warnings.push(format!(
+            "inspection profile {:?} is not the golden model's profile {:?}",
+            profile.name,
+            golden.profile_name()
+        ));
+    }
+    let (pe, ge) = (
+        profile.acquisition.exposure_s,
+        golden.noise_model().exposure_s,
+    );
+    if (pe - ge).abs() > 1e-9 * ge.abs() {
+        warnings.push(format!(
+            "profile exposure_s {pe} differs from the golden model's {ge}; saturation is judged with the profile's"
+        ));
+    }
+    let rel = (profile.rig.mm_per_px - golden.header().mm_per_px).abs() / golden.header().mm_per_px;
+    if rel > MM_PER_PX_REL_TOL {
+        warnings.push(format!(
+            "profile rig.mm_per_px {} differs from the ABTF's {}; areas use the ABTF's",
+            profile.rig.mm_per_px,
+            golden.header().mm_per_px
+        ));
+    }
+    if golden.count() == 1 {
+        warnings.push(
+            "the golden model holds one part: its spread is the noise model's floor only".into(),
+        );
+    }
+}
+
+/// A defect pixel: index, x, y and offset from the centroid (y up).
+type DefectPixel = (usize, usize, usize, [f64; 2]);
+
+/// Degrees by which a sample's rotation may lie outside the rotations of
+/// the golden parts before a warning.
+pub const ROTATION_SPAN_MARGIN_DEG: f64 = 1.0;
+
+/// The ABTF is back-rotated by the turntable angle only, so a part placed
+/// turned by ψ sees every lighting azimuth shifted by ψ in its own frame.
+/// Isotropic materials do not care; anisotropic ones (brushed metal, turned
+/// grooves, textile) change their highlights with it, and the golden spread
+/// only covers the rotations its parts had. Measured on the virtual rig
+/// (default profile, brushed steel): a sample turned 2° beyond the golden
+/// parts showed large faint regions (scores 6-15) far from the centre.
+fn rotation_warning(golden: &GoldenModel, gfs: &Rigid, warnings: &mut Vec<String>) {
+    let rotations = golden
+        .parts()
+        .iter()
+        .map(|p| p.golden_from_sample.rotation_deg);
+    let (lo, hi) = rotations.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| {
+        (lo.min(r), hi.max(r))
+    });
+    let r = gfs.rotation_deg;
+    if lo.is_finite() && (r < lo - ROTATION_SPAN_MARGIN_DEG || r > hi + ROTATION_SPAN_MARGIN_DEG) {
+        warnings.push(format!(
+            "the sample is turned {r:.2} deg relative to the golden reference, outside the golden parts' range [{lo:.2}, {hi:.2}] deg; anisotropic materials may show false regions (add good parts that cover the placement tolerance)"
+        ));
+    }
+}
+
+/// Per-defect sums of one situation.
+#[derive(Debug, Clone, Copy, Default)]
+struct RespAcc {
+    sum_z: f64,
+    sum_abs: f64,
+    /// Σ z·d over the defect (d = pixel − centroid, y up).
+    sum_zd: [f64; 2],
+    n: u32,
+    over_low: u32,
+}
+
+/// Second pass: per situation and defect, the response sums, from the
+/// planes' stored bytes at the defect pixels only.
+#[allow(clippy::too_many_arguments, reason = "the pass's shared inputs")]
+fn angular_responses(
+    golden: &GoldenModel,
+    reader: &AbtfReader,
+    spread: &SpreadModel,
+    regions: &[defects::Region],
+    gfs: &Rigid,
+    method: Resample,
+    lim: &ScoreLimits,
+    low: f32,
+    stats: &[SituationScore],
+) -> Result<Vec<Vec<ResponseSample>>, CompareError> {
+    let table = golden.header().situations.situations();
+    if regions.is_empty() {
+        return Ok(Vec::new());
+    }
+    let h = golden.header();
+    let (w, ch) = (h.width as usize, h.channels as usize);
+    let pw = PointWarp::new(gfs, h.width, h.height, method);
+    // Pixel coordinates and offsets from the centroid (y up) per defect.
+    let geo: Vec<Vec<DefectPixel>> = regions
+        .iter()
+        .map(|r| {
+            r.pixels
+                .iter()
+                .map(|&p| {
+                    let p = p as usize;
+                    let (x, y) = (p % w, p / w);
+                    let d = [x as f64 - r.centroid[0], r.centroid[1] - y as f64];
+                    (p, x, y, d)
+                })
+                .collect()
+        })
+        .collect();
+    let per_situation: Vec<Vec<RespAcc>> = (0..table.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut accs = vec![RespAcc::default(); regions.len()];
+            if stats.get(i).is_none_or(|s| s.rejected) {
+                return Ok(accs);
+            }
+            let inv_gain = (1.0 / stats[i].gain) as f32;
+            let sv = PlaneView::open(reader, i)?;
+            let mv = PlaneView::open(golden.mean_reader(), i)?;
+            let m2v = PlaneView::open(golden.m2_reader(), i)?;
+            // The M2 summed-area tables: the pooled spread needs whole
+            // windows, and one pass over the plane is cheaper than summing
+            // a window per defect pixel.
+            let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
+            for (k, t) in tables.iter_mut().enumerate() {
+                spread.m2_table(k, |j| m2v.get(j), t);
+            }
+            let (mut s, mut m, mut sd) = ([0f32; 4], [0f32; 4], [0f32; 4]);
+            for (acc, pixels) in accs.iter_mut().zip(&geo) {
+                'pixel: for &(p, x, y, d) in pixels {
+                    for k in 0..ch {
+                        let Some(v) = pw.sample(x, y, k, ch, |j| sv.get(j)) else {
+                            continue 'pixel;
+                        };
+                        s[k] = v;
+                        m[k] = mv.get(p * ch + k);
+                        sd[k] = spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k]);
+                    }
+                    if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {
+                        let zf = f64::from(z);
+                        acc.sum_z += zf;
+                        acc.sum_abs += zf.abs();
+                        acc.sum_zd[0] += zf * d[0];
+                        acc.sum_zd[1] += zf * d[1];
+                        acc.n += 1;
+                        if z.abs() > low {
+                            acc.over_low += 1;
+                        }
+                    }
+                }
+            }
+            Ok(accs)
+        })
+        .collect::<Result<_, CompareError>>()?;
+    Ok(regions
+        .iter()
+        .enumerate()
+        .map(|(k, r)| {
+            let [sxx, sxy, syy] = r.moments;
+            let area = r.area_px() as f64;
+            per_situation
+                .iter()
+                .zip(table)
+                .map(|(accs, sit)| {
+                    let a = accs[k];
+                    let n = f64::from(a.n.max(1));
+                    let (sp, cp) = sit.phi_deg.to_radians().sin_cos();
+                    let ramp2 = cp * cp * sxx + 2.0 * cp * sp * sxy + sp * sp * syy;
+                    let denom = (area * ramp2).sqrt();
+                    let proj = cp * a.sum_zd[0] + sp * a.sum_zd[1];
+                    ResponseSample {
+                        theta_deg: sit.theta_deg,
+                        phi_deg: sit.phi_deg,
+                        mean_z: (a.sum_z / n) as f32,
+                        mean_abs_z: (a.sum_abs / n) as f32,
+                        dipole_z: if denom > 0.0 && a.n > 0 {
+                            (proj / denom * (area / n)) as f32
+                        } else {
+                            0.0
+                        },
+                        scored_px: a.n,
+                        over_low_px: a.over_low,
+                    }
+                })
+                .collect()
+        })
+        .collect())
+}
+
+fn unreliable_counts(
+    situations: &[SituationResult],
+    acc: &PixelAccum,
+    pixels: usize,
+    ch: usize,
+) -> Unreliable {
+    let mut u = Unreliable {
+        total: (pixels * situations.len()) as u64,
+        sample_values: (pixels * ch * situations.len()) as u64,
+        ..Unreliable::default()
+    };
+    // Every value of a rejected situation is invalid; elsewhere the
+    // non-finite ones.
+    let mut invalid_values = 0u64;
+    for (i, s) in situations.iter().enumerate() {
+        let c = &s.score;
+        u.scored += c.scored_px;
+        u.outside += c.outside_px;
+        u.non_finite += c.non_finite_px;
+        u.saturated += c.saturated_px;
+        u.dark += c.dark_px;
+        u.non_finite_values += c.non_finite_values;
+        if c.rejected {
+            u.rejected += pixels as u64;
+            u.rejected_situations.push(i);
+        } else {
+            invalid_values += c.non_finite_values;
+        }
+    }
+    u.unscored_px = acc.scored().iter().filter(|&&n| n == 0).count() as u64;
+    invalid_values += u.rejected * ch as u64;
+    u.invalid_fraction = if u.sample_values == 0 {
+        0.0
+    } else {
+        invalid_values as f64 / u.sample_values as f64
+    };
+    u
+}

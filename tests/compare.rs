@@ -1,0 +1,835 @@
+//! `compare` end to end on the virtual rig (quick profile: 80 situations,
+//! 128² px): a golden model of three good parts, built once per test binary,
+//! against damaged, good, brightened, wrong, empty, mismatched, NaN-holding
+//! and truncated samples. Every result folder is checked with the shared
+//! contract checker `check-results`.
+
+use abtf_inspect::abtf::{AbtfHeader, AbtfReader, Metadata, SampleType, offsets, write_abtf};
+use abtf_inspect::build::{BuildOptions, build_abtf};
+use abtf_inspect::golden::{GoldenOptions, build_golden};
+use abtf_inspect::inspect::{
+    CompareError, CompareOptions, CompareResult, DefectClass, Rigid, Verdict, compare,
+};
+use abtf_inspect::profile::Profile;
+use abtf_inspect::rig::sim::{DefectSpec, SimRig};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Fixture {
+    dir: tempfile::TempDir,
+    profile: Profile,
+    golden: PathBuf,
+}
+
+static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+static COUNTER: AtomicU64 = AtomicU64::new(0);
+
+fn quick() -> Profile {
+    Profile::builtin("quick").expect("quick profile")
+}
+
+/// Scan a part with `profile` into `dir` and build its ABTF.
+fn scan_with(
+    dir: &Path,
+    profile: &Profile,
+    id: &str,
+    seed: u64,
+    defects: &[&str],
+    sample_type: SampleType,
+) -> (PathBuf, SimRig) {
+    let specs: Vec<DefectSpec> = defects
+        .iter()
+        .map(|d| d.parse().unwrap_or_else(|e| panic!("{d}: {e}")))
+        .collect();
+    let rig = SimRig::new(profile, id, seed, specs).expect("sim rig");
+    let out = dir.join(format!("{id}.abtf"));
+    let bo = BuildOptions {
+        sample_type,
+        resample: profile.acquisition.resample,
+        profile_name: profile.name.clone(),
+        ..BuildOptions::default()
+    };
+    build_abtf(&rig, &bo, &out).expect("build");
+    (out, rig)
+}
+
+fn fixture() -> &'static Fixture {
+    FIXTURE.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let profile = quick();
+        let parts: Vec<PathBuf> = (0..3)
+            .map(|k| {
+                scan_with(
+                    dir.path(),
+                    &profile,
+                    &format!("good-{k}"),
+                    1000 + k,
+                    &[],
+                    profile.acquisition.sample_type,
+                )
+                .0
+            })
+            .collect();
+        let golden = dir.path().join("golden");
+        let mut go = GoldenOptions::from_profile(&profile);
+        go.register = CompareOptions::from_profile(&profile).register;
+        build_golden(&parts, &golden, &go).expect("golden");
+        Fixture {
+            dir,
+            profile,
+            golden,
+        }
+    })
+}
+
+fn unique(name: &str) -> String {
+    format!("{name}-{}", COUNTER.fetch_add(1, Ordering::Relaxed))
+}
+
+fn scan(id: &str, seed: u64, defects: &[&str]) -> (PathBuf, SimRig) {
+    let f = fixture();
+    scan_with(
+        f.dir.path(),
+        &f.profile,
+        &unique(id),
+        seed,
+        defects,
+        f.profile.acquisition.sample_type,
+    )
+}
+
+fn run(sample: &Path) -> (Result<CompareResult, CompareError>, PathBuf) {
+    let f = fixture();
+    let out = f.dir.path().join(unique("out"));
+    let r = compare(
+        &f.golden,
+        sample,
+        &f.profile,
+        &out,
+        &CompareOptions::from_profile(&f.profile),
+    );
+    (r, out)
+}
+
+/// Run the shared contract checker on `dir` with the exit status the CLI
+/// would return for `verdict`.
+fn check_results(dir: &Path, verdict: Verdict) {
+    let tool = Path::new("/work/shared/tools/check-results");
+    let tool = if tool.exists() {
+        tool.to_path_buf()
+    } else {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/check-results")
+    };
+    let out = std::process::Command::new("python3")
+        .arg(&tool)
+        .arg(dir)
+        .arg("--exit-code")
+        .arg(verdict.exit_code().to_string())
+        .output()
+        .expect("python3 runs check-results");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check-results {}: {text}{}",
+        dir.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("conforms"), "{text}");
+}
+
+/// Fraction of a defect's pixels that lie on (or within `slack` px of) the
+/// truth, which is in the sample's frame: golden pixels are mapped through
+/// sample_from_golden.
+fn overlap(result: &CompareResult, truth: &image::GrayImage, id: u32, slack: i64) -> f64 {
+    let d = result.defects.iter().find(|d| d.id == id).expect("defect");
+    let w = result.anomaly.width as usize;
+    let c = Rigid::image_center(result.anomaly.width, result.anomaly.height);
+    let sfg = result.registration.golden_from_sample.inverse();
+    let hits = d
+        .pixels
+        .iter()
+        .filter(|&&p| {
+            let g = [(p as usize % w) as f64, (p as usize / w) as f64];
+            let s = sfg.apply(c, g);
+            let (sx, sy) = (s[0].round() as i64, s[1].round() as i64);
+            (-slack..=slack).any(|dy| {
+                (-slack..=slack).any(|dx| {
+                    let (x, y) = (sx + dx, sy + dy);
+                    x >= 0
+                        && y >= 0
+                        && (x as u32) < truth.width()
+                        && (y as u32) < truth.height()
+                        && truth.get_pixel(x as u32, y as u32)[0] == 255
+                })
+            })
+        })
+        .count();
+    hits as f64 / d.pixels.len().max(1) as f64
+}
+
+fn describe(r: &CompareResult) -> String {
+    let mut s = format!(
+        "verdict {:?}, {} defects, registration {:?} residual {:.3}\n",
+        r.verdict,
+        r.defects.len(),
+        r.registration.golden_from_sample,
+        r.registration.residual
+    );
+    for d in &r.defects {
+        s += &format!(
+            "  #{} {} at ({:.1}, {:.1}) {}x{} area {} px peak {:.2} mean {:.2} θ {} φ {} {:?}\n",
+            d.id,
+            d.class,
+            d.centroid_x,
+            d.centroid_y,
+            d.width,
+            d.height,
+            d.area_px,
+            d.peak_score,
+            d.mean_score,
+            d.theta_deg,
+            d.phi_deg,
+            d.features
+        );
+    }
+    s
+}
+
+/// Overwrite samples of an f32 ABTF with `value` (e.g. NaN, which the
+/// crate's writer never stores) and fix the plane and header checksums, as
+/// another tool might have written it.
+fn poke_f32(path: &Path, samples: &[(usize, usize)], value: f32) {
+    let r = AbtfReader::open(path).unwrap();
+    assert_eq!(r.header().sample_type, SampleType::F32);
+    let layout = *r.layout();
+    drop(r);
+    let mut b = std::fs::read(path).unwrap();
+    let mut planes: Vec<usize> = samples.iter().map(|s| s.0).collect();
+    planes.dedup();
+    for &(plane, i) in samples {
+        let at = layout.plane_offset(plane as u64).unwrap() as usize + 4 * i;
+        b[at..at + 4].copy_from_slice(&value.to_le_bytes());
+    }
+    for plane in planes {
+        let start = layout.plane_offset(plane as u64).unwrap() as usize;
+        let crc = crc32fast::hash(&b[start..start + layout.plane_bytes as usize]);
+        let e = layout.entry_offset(plane as u64).unwrap() as usize + offsets::entry::PLANE_CRC;
+        b[e..e + 4].copy_from_slice(&crc.to_le_bytes());
+    }
+    let h = layout.header_crc_offset as usize;
+    let crc = crc32fast::hash(&b[..h]);
+    b[h..h + 4].copy_from_slice(&crc.to_le_bytes());
+    std::fs::write(path, b).unwrap();
+}
+
+fn failed_rules(r: &CompareResult) -> Vec<&str> {
+    r.rules
+        .iter()
+        .filter(|x| !x.passed)
+        .map(|x| x.rule.as_str())
+        .collect()
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn each_kind_of_damage_fails_with_a_defect_on_the_truth() {
+    for (spec, class, seed) in [
+        (
+            "scratch:x=60,y=50,length=40,angle=30,width=1.5",
+            DefectClass::Scratch,
+            21,
+        ),
+        ("dent:x=70,y=60,radius=6", DefectClass::Dent, 22),
+        ("stain:x=50,y=70,radius=8", DefectClass::Stain, 23),
+        ("coating:x=64,y=64,radius=10", DefectClass::Coating, 24),
+    ] {
+        let (sample, rig) = scan("damaged", seed, &[spec]);
+        let (r, out) = run(&sample);
+        let r = r.unwrap_or_else(|e| panic!("{spec}: {e}"));
+        assert_eq!(r.verdict, Verdict::Fail, "{spec}: {}", describe(&r));
+        assert!(failed_rules(&r).contains(&"max_defect_count"), "{spec}");
+        let truth = rig.truth_mask();
+        let best = r
+            .defects
+            .iter()
+            .map(|d| (overlap(&r, &truth, d.id, 1), d))
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap_or_else(|| panic!("{spec}: no defect"));
+        assert!(
+            best.0 >= 0.8,
+            "{spec}: best defect #{} has {:.2} of its pixels on the truth\n{}",
+            best.1.id,
+            best.0,
+            describe(&r)
+        );
+        assert_eq!(best.1.class, class, "{spec}: {}", describe(&r));
+        assert_eq!(r.defects.len(), 1, "{spec}: {}", describe(&r));
+        check_results(&out, r.verdict);
+        // The angular response of every defect, one row per situation.
+        for d in &r.defects {
+            let text = std::fs::read_to_string(out.join(format!("defects/{}.csv", d.id))).unwrap();
+            assert_eq!(text.lines().count(), 1 + r.situations.len(), "{spec}");
+        }
+        let s = summary(&out);
+        assert_eq!(s["defects"][0]["class"], class.name(), "{spec}");
+        assert_eq!(s["failed_rules"][0], "max_defect_count", "{spec}");
+        // The mask marks the defect pixels, in the golden frame.
+        let marked = r.mask.pixels().filter(|p| p[0] == 255).count() as u64;
+        assert_eq!(
+            marked,
+            r.defects.iter().map(|d| d.area_px).sum::<u64>(),
+            "{spec}"
+        );
+    }
+}
+
+#[test]
+fn a_good_part_passes_with_no_defects() {
+    let (sample, _) = scan("good", 31, &[]);
+    let (r, out) = run(&sample);
+    let r = r.expect("compare");
+    assert_eq!(r.verdict, Verdict::Pass, "{}", describe(&r));
+    assert!(r.defects.is_empty());
+    let max = r.anomaly.data.iter().copied().fold(0f32, f32::max);
+    assert!(
+        max < f32::from(6u8),
+        "largest anomaly score {max} on a good part"
+    );
+    check_results(&out, r.verdict);
+    let defects = std::fs::read_to_string(out.join("defects.csv")).unwrap();
+    assert_eq!(defects.lines().count(), 1, "header only: {defects}");
+    let situations = std::fs::read_to_string(out.join("situations.csv")).unwrap();
+    assert_eq!(situations.lines().count(), 1 + 80);
+    assert!(r.mask.pixels().all(|p| p[0] == 0));
+    let s = summary(&out);
+    assert_eq!(s["verdict"], "pass");
+    assert_eq!(s["sample"]["part_id"], r_part_id(&sample));
+    assert!(s["registration"]["ncc"].as_f64().unwrap() > 0.9);
+    assert_eq!(s["anomaly_scale"], 100.0);
+
+    // A rerun into the same folder replaces everything: a damaged part
+    // first, then the good one leaves no stale response files.
+    let (damaged, _) = scan("damaged", 32, &["stain:x=50,y=70,radius=8"]);
+    let f = fixture();
+    let opts = CompareOptions::from_profile(&f.profile);
+    let again = f.dir.path().join(unique("rerun"));
+    let bad = compare(&f.golden, &damaged, &f.profile, &again, &opts).unwrap();
+    assert_eq!(bad.verdict, Verdict::Fail);
+    assert!(again.join("defects/1.csv").exists());
+    let good = compare(&f.golden, &sample, &f.profile, &again, &opts).unwrap();
+    assert_eq!(good.verdict, Verdict::Pass);
+    assert!(!again.join("defects/1.csv").exists(), "stale response file");
+    check_results(&again, good.verdict);
+    let leftovers: Vec<_> = std::fs::read_dir(&again)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+fn r_part_id(path: &Path) -> String {
+    AbtfReader::open(path)
+        .unwrap()
+        .header()
+        .metadata
+        .part_id
+        .clone()
+}
+
+#[test]
+fn a_ten_percent_brightness_change_still_passes() {
+    let f = fixture();
+    for factor in [1.1, 0.9] {
+        // Same product (the material follows the profile name), every LED
+        // brighter or darker by 10 %.
+        let mut profile = f.profile.clone();
+        profile.sim.irradiance *= factor;
+        let (sample, _) = scan_with(
+            f.dir.path(),
+            &profile,
+            &unique("bright"),
+            41,
+            &[],
+            profile.acquisition.sample_type,
+        );
+        let (r, out) = run(&sample);
+        let r = r.expect("compare");
+        assert_eq!(r.verdict, Verdict::Pass, "gain {factor}: {}", describe(&r));
+        let mut gains: Vec<f64> = r.situations.iter().map(|s| s.score.gain).collect();
+        gains.sort_by(f64::total_cmp);
+        let median = gains[gains.len() / 2];
+        assert!(
+            (median - factor).abs() < 0.03,
+            "gain {factor}: median estimated gain {median}"
+        );
+        check_results(&out, r.verdict);
+    }
+}
+
+#[test]
+fn a_wrong_part_or_an_empty_turntable_is_a_registration_error() {
+    let f = fixture();
+    // Another product: same rig and size, another material.
+    let mut other = f.profile.clone();
+    other.sim.material = "woven-textile".into();
+    let (wrong, _) = scan_with(
+        f.dir.path(),
+        &other,
+        &unique("wrong"),
+        51,
+        &[],
+        other.acquisition.sample_type,
+    );
+    let (r, out) = run(&wrong);
+    match r {
+        Err(CompareError::Registration { sample, .. }) => assert_eq!(sample, wrong),
+        other => panic!("wrong part: expected a registration error, got {other:?}"),
+    }
+    assert!(
+        !out.join("summary.json").exists(),
+        "no results for an error"
+    );
+
+    // An empty turntable: sensor noise around a constant.
+    let golden = AbtfReader::open(&f.golden.join("mean.abtf")).unwrap();
+    let mut header = golden.header().clone();
+    header.sample_type = SampleType::F16;
+    header.metadata = Metadata {
+        part_id: "empty".into(),
+        profile: f.profile.name.clone(),
+        ..Metadata::default()
+    };
+    let n = (header.width * header.height) as usize;
+    let planes: Vec<Vec<f32>> = (0..header.situations.len())
+        .map(|i| {
+            (0..n)
+                .map(|p| 2.0 + 0.01 * (((p * 7919 + i * 104_729) % 1000) as f32 / 1000.0 - 0.5))
+                .collect()
+        })
+        .collect();
+    let empty = f.dir.path().join(unique("empty") + ".abtf");
+    write_abtf(&empty, header, &planes).unwrap();
+    let (r, _) = run(&empty);
+    assert!(
+        matches!(r, Err(CompareError::Registration { .. })),
+        "empty turntable: {r:?}"
+    );
+}
+
+fn write_like_golden(edit: impl Fn(&mut AbtfHeader)) -> PathBuf {
+    let f = fixture();
+    let golden = AbtfReader::open(&f.golden.join("mean.abtf")).unwrap();
+    let mut header = golden.header().clone();
+    header.metadata.part_id = "mismatch".into();
+    edit(&mut header);
+    let n = (header.width * header.height * header.channels) as usize;
+    let planes = vec![vec![1.0f32; n]; header.situations.len()];
+    let path = f.dir.path().join(unique("mismatch") + ".abtf");
+    write_abtf(&path, header, &planes).unwrap();
+    path
+}
+
+#[test]
+fn mismatched_samples_are_errors_naming_what_differs() {
+    use abtf_inspect::lighting::SituationTable;
+    type Edit = Box<dyn Fn(&mut AbtfHeader)>;
+    let cases: Vec<(Edit, &str)> = vec![
+        (
+            Box::new(|h: &mut AbtfHeader| {
+                h.width = 64;
+                h.height = 64;
+            }),
+            "size 64x64",
+        ),
+        (Box::new(|h: &mut AbtfHeader| h.channels = 3), "3 channels"),
+        (
+            Box::new(|h: &mut AbtfHeader| {
+                let mut s = h.situations.situations().to_vec();
+                s.pop();
+                h.situations = SituationTable::new(s);
+            }),
+            "79 lighting situations",
+        ),
+        (
+            Box::new(|h: &mut AbtfHeader| {
+                let thetas: Vec<f64> = (0..10).map(|i| 5.0 + 9.0 * i as f64).collect();
+                let phis: Vec<f64> = (0..8).map(|i| 45.0 * i as f64).collect();
+                h.situations = SituationTable::from_grid(&thetas, &phis);
+            }),
+            "situation 0",
+        ),
+        (
+            Box::new(|h: &mut AbtfHeader| h.mm_per_px *= 2.0),
+            "pixel pitch",
+        ),
+    ];
+    for (edit, what) in cases {
+        let path = write_like_golden(edit);
+        let (r, _) = run(&path);
+        match r {
+            Err(e @ CompareError::Incompatible { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains(what), "expected {what:?} in: {msg}");
+                assert!(msg.contains(&path.display().to_string()), "{msg}");
+            }
+            other => panic!("{what}: expected an incompatibility, got {other:?}"),
+        }
+    }
+    // A sample of the default profile (256², 480 situations) too.
+    let default = Profile::builtin("default").unwrap();
+    let (table, _) = default.situation_table();
+    let path = write_like_golden(|h| {
+        h.width = 256;
+        h.height = 256;
+        h.situations = table.clone();
+    });
+    assert!(matches!(
+        run(&path).0,
+        Err(CompareError::Incompatible { .. })
+    ));
+}
+
+#[test]
+fn nan_samples_are_counted_and_never_scored() {
+    let f = fixture();
+    let (sample, _) = scan_with(
+        f.dir.path(),
+        &f.profile,
+        &unique("nan"),
+        61,
+        &[],
+        SampleType::F32,
+    );
+    // A few NaN and infinite values in three planes: not scored, counted,
+    // and the part still passes (far below max_invalid_fraction).
+    let w = 128;
+    let few: Vec<(usize, usize)> = [3usize, 40, 77]
+        .iter()
+        .flat_map(|&plane| (0..5).map(move |k| (plane, 60 * w + 60 + k)))
+        .collect();
+    poke_f32(&sample, &few[..10], f32::NAN);
+    poke_f32(&sample, &few[10..], f32::INFINITY);
+    let (r, out) = run(&sample);
+    let r = r.expect("compare");
+    assert_eq!(r.unreliable.non_finite_values, 15);
+    assert!(r.unreliable.non_finite >= 15, "{:?}", r.unreliable);
+    assert_eq!(r.verdict, Verdict::Pass, "{}", describe(&r));
+    assert!(
+        r.warnings.iter().any(|w| w.contains("NaN")),
+        "{:?}",
+        r.warnings
+    );
+    assert!(r.anomaly.data.iter().all(|v| v.is_finite()));
+    check_results(&out, r.verdict);
+
+    // A whole plane of NaN (1/80 of the values) fails the part by the
+    // max_invalid_fraction rule instead of passing it uninspected.
+    let all: Vec<(usize, usize)> = (0..w * w).map(|i| (10, i)).collect();
+    poke_f32(&sample, &all, f32::NAN);
+    let (r, out) = run(&sample);
+    let r = r.expect("compare");
+    assert_eq!(r.verdict, Verdict::Fail);
+    assert_eq!(failed_rules(&r), ["max_invalid_fraction"], "{:?}", r.rules);
+    assert!(
+        (r.unreliable.invalid_fraction - (w * w + 15) as f64 / (80 * w * w) as f64).abs() < 1e-9,
+        "{:?}",
+        r.unreliable
+    );
+    check_results(&out, r.verdict);
+    assert_eq!(summary(&out)["failed_rules"][0], "max_invalid_fraction");
+}
+
+#[test]
+fn a_truncated_sample_is_an_error() {
+    let (sample, _) = scan("truncated", 71, &[]);
+    let len = std::fs::metadata(&sample).unwrap().len();
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&sample)
+        .unwrap();
+    f.set_len(len - 1000).unwrap();
+    drop(f);
+    let (r, _) = run(&sample);
+    match r {
+        Err(CompareError::Sample(e)) => {
+            assert!(e.to_string().contains("truncated"), "{e}")
+        }
+        other => panic!("expected a truncation error, got {other:?}"),
+    }
+}
+
+/// The confusion matrix of the classifier on the virtual rig: for each of
+/// three materials a golden model of three good parts, then parts with one
+/// random moderate defect of each class (several seeds) and good parts.
+/// Run with `cargo test --test compare confusion -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement: scans ~80 parts (about a minute)"]
+fn confusion_matrix() {
+    use abtf_inspect::rig::sim::{DefectKind, Severity, random_defect};
+    use rand::SeedableRng;
+    let seeds: u64 = std::env::var("CONFUSION_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
+    let materials = ["coated-plastic", "brushed-steel", "woven-textile"];
+    let dir = tempfile::tempdir().unwrap();
+    let classes = DefectClass::ALL;
+    // rows: truth (4 kinds + good), columns: predicted class or "missed".
+    let mut total = vec![vec![0usize; 7]; 5];
+    for material in materials {
+        let mut profile = quick();
+        profile.sim.material = material.to_string();
+        let mdir = dir.path().join(material);
+        std::fs::create_dir_all(&mdir).unwrap();
+        let parts: Vec<PathBuf> = (0..3)
+            .map(|k| {
+                scan_with(
+                    &mdir,
+                    &profile,
+                    &format!("good-{k}"),
+                    500 + k,
+                    &[],
+                    SampleType::F16,
+                )
+                .0
+            })
+            .collect();
+        let golden = mdir.join("golden");
+        let mut go = GoldenOptions::from_profile(&profile);
+        go.register = CompareOptions::from_profile(&profile).register;
+        build_golden(&parts, &golden, &go).unwrap();
+        let opts = CompareOptions::from_profile(&profile);
+        let mut m = vec![vec![0usize; 7]; 5];
+        for (row, kind) in DefectKind::ALL.iter().enumerate() {
+            for s in 0..seeds {
+                let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(s * 31 + row as u64);
+                let spec = random_defect(*kind, Severity::Moderate, [128, 128], &mut rng);
+                let rig = SimRig::new(&profile, "d", 900 + s, vec![spec.clone()]).unwrap();
+                let out = mdir.join(format!("{kind}-{s}.abtf"));
+                let bo = BuildOptions {
+                    sample_type: SampleType::F16,
+                    profile_name: profile.name.clone(),
+                    ..BuildOptions::default()
+                };
+                build_abtf(&rig, &bo, &out).unwrap();
+                let res_dir = mdir.join(format!("{kind}-{s}"));
+                let r = match compare(&golden, &out, &profile, &res_dir, &opts) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        eprintln!("{material} {spec}: error {e}");
+                        m[row][6] += 1;
+                        continue;
+                    }
+                };
+                let truth = rig.truth_mask();
+                // The detection: the defect overlapping the truth the most.
+                let best = r
+                    .defects
+                    .iter()
+                    .map(|d| (overlap(&r, &truth, d.id, 1), d))
+                    .filter(|(o, _)| *o > 0.3)
+                    .max_by(|a, b| a.0.total_cmp(&b.0));
+                let col = match best {
+                    Some((_, d)) => classes.iter().position(|c| *c == d.class).unwrap(),
+                    None => 5,
+                };
+                m[row][col] += 1;
+                let false_pos = r
+                    .defects
+                    .iter()
+                    .filter(|d| overlap(&r, &truth, d.id, 2) < 0.05)
+                    .count();
+                eprintln!(
+                    "{material} {spec}: {} (false positives {false_pos})\n{}",
+                    best.map_or("missed".to_string(), |(o, d)| format!(
+                        "{} overlap {o:.2}",
+                        d.class
+                    )),
+                    describe(&r)
+                );
+            }
+        }
+        for s in 0..seeds {
+            let (out, _) = scan_with(
+                &mdir,
+                &profile,
+                &format!("ok-{s}"),
+                700 + s,
+                &[],
+                SampleType::F16,
+            );
+            let r = match compare(
+                &golden,
+                &out,
+                &profile,
+                &mdir.join(format!("ok-{s}")),
+                &opts,
+            ) {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("{material} good {s}: error {e}");
+                    m[4][6] += 1;
+                    continue;
+                }
+            };
+            let max: f32 = r.anomaly.data.iter().copied().fold(0.0, f32::max);
+            eprintln!(
+                "{material} good {s}: {} defects, max score {max:.2}\n{}",
+                r.defects.len(),
+                describe(&r)
+            );
+            match r.defects.first() {
+                Some(d) => m[4][classes.iter().position(|c| *c == d.class).unwrap()] += 1,
+                None => m[4][5] += 1,
+            }
+        }
+        eprintln!("{material}:\n{}", matrix_text(&m));
+        for (t, r) in total.iter_mut().zip(&m) {
+            for (a, b) in t.iter_mut().zip(r) {
+                *a += b;
+            }
+        }
+    }
+    eprintln!("all materials:\n{}", matrix_text(&total));
+}
+
+fn matrix_text(m: &[Vec<usize>]) -> String {
+    let rows = ["scratch", "dent", "stain", "coating", "good"];
+    let mut s = format!(
+        "{:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}\n",
+        "truth", "scratch", "dent", "stain", "coating", "unknown", "none", "error"
+    );
+    for (name, r) in rows.iter().zip(m) {
+        s += &format!(
+            "{:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}\n",
+            name, r[0], r[1], r[2], r[3], r[4], r[5], r[6]
+        );
+    }
+    s
+}
+
+/// The speed measurement: compare of a default-profile part (480
+/// situations, 256² mono f16) against a golden model of three parts, and a
+/// plain streamed pass over the same bytes (decode every plane of the
+/// sample, the golden mean and the golden spread) in the same run. Run with
+/// `cargo test --release --test compare speed -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement: scans four default-profile parts (release build recommended)"]
+fn speed_default_profile() {
+    use rayon::prelude::*;
+    let profile = Profile::builtin("default").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let t = std::time::Instant::now();
+    let parts: Vec<PathBuf> = (0..3)
+        .map(|k| {
+            scan_with(
+                dir.path(),
+                &profile,
+                &format!("good-{k}"),
+                100 + k,
+                &[],
+                SampleType::F16,
+            )
+            .0
+        })
+        .collect();
+    let (sample, _) = scan_with(
+        dir.path(),
+        &profile,
+        "sample",
+        200,
+        &["scratch:x=120,y=100,length=60,angle=30,width=1.5"],
+        SampleType::F16,
+    );
+    let golden = dir.path().join("golden");
+    let opts = CompareOptions::from_profile(&profile);
+    let mut go = GoldenOptions::from_profile(&profile);
+    go.register = opts.register.clone();
+    build_golden(&parts, &golden, &go).unwrap();
+    eprintln!(
+        "setup {:.1} s, {} threads",
+        t.elapsed().as_secs_f64(),
+        rayon::current_num_threads()
+    );
+    let model = abtf_inspect::golden::GoldenModel::open(&golden).unwrap();
+    for p in model.parts() {
+        eprintln!(
+            "golden part {}: {:?} residual {:.3} ncc {:.3}",
+            p.part_id, p.golden_from_sample, p.residual, p.ncc
+        );
+    }
+    if std::env::var_os("SPEED_GOOD").is_some() {
+        for k in 0..2 {
+            let (good, _) = scan_with(
+                dir.path(),
+                &profile,
+                &format!("ok-{k}"),
+                300 + k,
+                &[],
+                SampleType::F16,
+            );
+            let r = compare(
+                &golden,
+                &good,
+                &profile,
+                &dir.path().join(format!("ok-{k}")),
+                &opts,
+            )
+            .unwrap();
+            eprintln!("good part {k}: {}", describe(&r));
+        }
+    }
+    let reader = AbtfReader::open(&sample).unwrap();
+    let spp = reader.samples_per_plane();
+    let plain = || {
+        let t = std::time::Instant::now();
+        let checksum: f64 = (0..reader.plane_count())
+            .into_par_iter()
+            .map_init(
+                || (vec![0f32; spp], vec![0f32; spp], vec![0f32; spp]),
+                |(s, m, sd), i| {
+                    reader.read_plane_f32(i, s).unwrap();
+                    model.mean_and_spread_plane(i, m, sd).unwrap();
+                    f64::from(s[i] + m[i] + sd[i])
+                },
+            )
+            .sum();
+        (t.elapsed().as_secs_f64(), checksum)
+    };
+    let mut best_plain = f64::INFINITY;
+    let mut best_compare = f64::INFINITY;
+    for round in 0..3 {
+        let (tp, c) = plain();
+        let t = std::time::Instant::now();
+        let r = compare(
+            &golden,
+            &sample,
+            &profile,
+            &dir.path().join(format!("out-{round}")),
+            &opts,
+        )
+        .unwrap();
+        let tc = t.elapsed().as_secs_f64();
+        eprintln!(
+            "round {round}: plain pass {tp:.3} s (checksum {c:.1}), compare {tc:.3} s = {:.2}x; {:?}; {} defects, verdict {:?}",
+            tc / tp,
+            r.timings,
+            r.defects.len(),
+            r.verdict
+        );
+        if round == 0 {
+            eprintln!("{}warnings: {:?}", describe(&r), r.warnings);
+        }
+        best_plain = best_plain.min(tp);
+        best_compare = best_compare.min(tc);
+    }
+    eprintln!(
+        "best: plain pass {best_plain:.3} s, compare {best_compare:.3} s, ratio {:.2}",
+        best_compare / best_plain
+    );
+}
