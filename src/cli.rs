@@ -1,6 +1,7 @@
 //! Command-line front end (DESIGN.md "Command line", contract).
 
 use abtf_inspect::abtf::{self, AbtfReader, SampleType};
+use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
 use abtf_inspect::build::{BuildOptions, BuildReport, build_abtf};
 use abtf_inspect::profile::{Profile, Resample};
@@ -89,6 +90,21 @@ enum Command {
         #[arg(long)]
         profile: Option<String>,
     },
+    /// Inspect a part against a golden model (exit 0 pass, 1 fail, 2 error).
+    Compare {
+        /// The golden model folder.
+        #[arg(long)]
+        golden: PathBuf,
+        /// The part's ABTF.
+        #[arg(long)]
+        sample: PathBuf,
+        /// Results folder (summary.json, defects.csv, situations.csv, anomaly.png, mask.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// Inspection profile (default: the profile named in the sample).
+        #[arg(long)]
+        profile: Option<String>,
+    },
     /// Header, situations, size and checksums of an ABTF file.
     Info {
         file: PathBuf,
@@ -137,6 +153,8 @@ impl From<SampleTypeArg> for SampleType {
 /// Outcome of a command, mapped to the exit status.
 enum Outcome {
     Ok,
+    /// `compare`: the part failed inspection.
+    Fail,
 }
 
 pub fn main_with_args(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
@@ -150,6 +168,7 @@ pub fn main_with_args(args: impl IntoIterator<Item = std::ffi::OsString>) -> Exi
     };
     match run(cli) {
         Ok(Outcome::Ok) => ExitCode::SUCCESS,
+        Ok(Outcome::Fail) => ExitCode::from(1),
         Err(e) => {
             eprintln!("abtf-inspect: error: {e:#}");
             ExitCode::from(2)
@@ -210,6 +229,17 @@ fn run(cli: Cli) -> Result<Outcome> {
                 r.seconds
             );
             Ok(Outcome::Ok)
+        }
+        Command::Compare { golden, sample, out, profile } => {
+            let profile = match profile {
+                Some(p) => load_profile(&p)?,
+                None => profile_of(&sample)?,
+            };
+            let result = compare_part(&golden, &sample, &profile, &out)?;
+            Ok(match result.verdict {
+                Verdict::Pass => Outcome::Ok,
+                Verdict::Fail => Outcome::Fail,
+            })
         }
         Command::Info { file, no_verify } => {
             let reader = AbtfReader::open(&file)?;
@@ -334,23 +364,97 @@ fn print_build(r: &BuildReport) {
     );
 }
 
+/// Compare one part and print the verdict and its defects.
+fn compare_part(golden: &Path, sample: &Path, profile: &Profile, out: &Path) -> Result<CompareResult> {
+    let opts = CompareOptions::from_profile(profile);
+    let r = compare(golden, sample, profile, out, &opts)?;
+    let reg = &r.registration.golden_from_sample;
+    println!(
+        "{}: {} ({} defects) — registered dx {:+.2} px, dy {:+.2} px, rotation {:+.3}°, residual {:.3}",
+        sample.display(),
+        r.verdict.name().to_uppercase(),
+        r.defects.len(),
+        reg.dx_px,
+        reg.dy_px,
+        reg.rotation_deg,
+        r.registration.residual
+    );
+    for d in &r.defects {
+        println!(
+            "  #{} {:<8} at ({:.0}, {:.0}) px, {:.3} mm², peak score {:.1}, most visible at θ {:.2}° φ {:.1}°",
+            d.id,
+            d.class.name(),
+            d.centroid_x,
+            d.centroid_y,
+            d.area_mm2,
+            d.peak_score,
+            d.theta_deg,
+            d.phi_deg
+        );
+    }
+    for w in &r.warnings {
+        println!("  note: {w}");
+    }
+    println!("  results: {}", out.display());
+    Ok(r)
+}
+
+/// End to end on the virtual rig: a golden model from good parts, then a
+/// damaged and a good part scanned and compared.
 fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     let profile = load_profile(profile)?;
     let dir = match out {
         Some(d) => d,
-        None => PathBuf::from("reports").join(format!("demo-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"))),
+        None => PathBuf::from("reports")
+            .join(format!("demo-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"))),
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let part = "DEMO-1";
-    let abtf_path = dir.join(format!("{part}.abtf"));
-    let truth = dir.join(format!("{part}.truth.png"));
-    let defects = vec!["scratch:x=100,y=90,length=80,angle=30,width=1.5".to_string(), "dent:x=180,y=170,radius=10".to_string()];
-    println!("scanning virtual part {part} with profile {} ({} situations)...", profile.name, profile.situation_count());
-    let report = scan(&profile, part, "sim", 1, &defects, None, Some(&truth), &abtf_path)?;
-    print_build(&report);
-    let reader = AbtfReader::open(&abtf_path)?;
-    print!("{}", abtf::describe(&reader, true));
-    println!("ground-truth defect mask: {}", truth.display());
-    println!("(inspection against a golden model arrives with the inspection stage)");
+    println!(
+        "demo: profile {} ({} situations, material {}), output in {}",
+        profile.name,
+        profile.situation_count(),
+        profile.sim.material,
+        dir.display()
+    );
+
+    let good_count = 4u64;
+    let mut good = Vec::new();
+    for seed in 1..=good_count {
+        let part = format!("GOOD-{seed}");
+        let path = dir.join(format!("{part}.abtf"));
+        let r = scan(&profile, &part, "sim", seed, &[], None, None, &path)?;
+        print_build(&r);
+        good.push(path);
+    }
+    let golden = dir.join("golden");
+    let mut gopts = GoldenOptions::from_profile(&profile);
+    gopts.replace = true;
+    let g = build_golden(&good, &golden, &gopts)?;
+    println!("golden model {}: {} parts in {:.2} s", golden.display(), g.part_count, g.seconds);
+
+    let (w, h) = (profile.rig.roi.width as f64, profile.rig.roi.height as f64);
+    let defects = vec![
+        format!(
+            "scratch:x={:.0},y={:.0},length={:.0},angle=30,width=1.5",
+            0.35 * w,
+            0.35 * h,
+            0.3 * w
+        ),
+        format!("dent:x={:.0},y={:.0},radius={:.0}", 0.7 * w, 0.68 * h, (0.04 * w).max(4.0)),
+    ];
+    let mut verdicts = Vec::new();
+    for (part, seed, defects) in [("DAMAGED-1", 101u64, defects), ("GOOD-NEW-1", 102, vec![])] {
+        let path = dir.join(format!("{part}.abtf"));
+        let truth = (!defects.is_empty()).then(|| dir.join(format!("{part}.truth.png")));
+        let r = scan(&profile, part, "sim", seed, &defects, None, truth.as_deref(), &path)?;
+        print_build(&r);
+        let result = compare_part(&golden, &path, &profile, &dir.join(format!("compare-{part}")))?;
+        verdicts.push((part, result.verdict));
+    }
+    println!();
+    for (part, v) in &verdicts {
+        println!("{part}: {}", v.name().to_uppercase());
+    }
+    println!("results in {}", dir.display());
     Ok(Outcome::Ok)
 }

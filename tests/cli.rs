@@ -108,8 +108,10 @@ fn builds_the_real_cat_photographs() {
 fn demo_runs_end_to_end_on_the_quick_profile() {
     let dir = tempfile::tempdir().unwrap();
     let out = ok(&["demo", "--profile", "quick", "--out", s(dir.path())]);
-    assert!(out.contains("DEMO-1.abtf"), "{out}");
-    assert!(dir.path().join("DEMO-1.abtf").is_file());
+    assert!(out.contains("DAMAGED-1: FAIL"), "{out}");
+    assert!(out.contains("GOOD-NEW-1: PASS"), "{out}");
+    check_results(&dir.path().join("compare-DAMAGED-1"), 1);
+    check_results(&dir.path().join("compare-GOOD-NEW-1"), 0);
 }
 
 #[test]
@@ -135,4 +137,58 @@ fn bad_input_exits_2_naming_the_culprit() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     fails(&["info", s(&cut)], "truncated");
     assert!(!out.exists(), "a failed scan must not leave {}", out.display());
+}
+
+/// The contract checker: the shared one beside the checkout when present,
+/// else the copy kept in `tests/tools/` (same file) so a lone clone tests too.
+fn check_results(dir: &Path, exit_code: i32) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shared = root.join("../shared/tools/check-results");
+    let tool = if shared.is_file() { shared } else { root.join("tests/tools/check-results") };
+    let o = Command::new("python3")
+        .arg(&tool)
+        .arg(dir)
+        .arg("--exit-code")
+        .arg(exit_code.to_string())
+        .output()
+        .expect("python3 runs check-results");
+    assert!(o.status.success(), "check-results {}:\n{}", dir.display(), text(&o));
+}
+
+#[test]
+fn golden_then_compare_exit_codes_follow_the_verdict() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    for seed in ["1", "2", "3"] {
+        let out = p(&format!("good{seed}.abtf"));
+        ok(&["scan", "--profile", "quick", "--part", &format!("G{seed}"), "--seed", seed, "--out", s(&out)]);
+    }
+    let golden = p("golden");
+    let g = ok(&["golden", "--out", s(&golden), s(&p("good1.abtf")), s(&p("good2.abtf"))]);
+    assert!(g.contains("2 parts"), "{g}");
+    let g = ok(&["golden", "--out", s(&golden), "--extend", s(&p("good3.abtf"))]);
+    assert!(g.contains("3 parts (1 added)"), "{g}");
+    fails(&["golden", "--out", s(&golden), s(&p("good1.abtf"))], "already exists");
+
+    // A damaged part fails with exit 1, a new good part passes with exit 0.
+    let bad = p("bad.abtf");
+    ok(&["scan", "--profile", "quick", "--part", "B1", "--seed", "11", "--defect", "dent:x=64,y=64,radius=8", "--out", s(&bad)]);
+    let o = run(&["compare", "--golden", s(&golden), "--sample", s(&bad), "--out", s(&p("cmp-bad"))]);
+    assert_eq!(o.status.code(), Some(1), "damaged part should fail:\n{}", text(&o));
+    assert!(text(&o).contains("FAIL"), "{}", text(&o));
+    check_results(&p("cmp-bad"), 1);
+
+    let fine = p("fine.abtf");
+    ok(&["scan", "--profile", "quick", "--part", "F1", "--seed", "12", "--out", s(&fine)]);
+    let o = run(&["compare", "--golden", s(&golden), "--sample", s(&fine), "--out", s(&p("cmp-fine"))]);
+    assert_eq!(o.status.code(), Some(0), "good part should pass:\n{}", text(&o));
+    check_results(&p("cmp-fine"), 0);
+
+    // A part of another product does not register: exit 2, no verdict.
+    let other = p("other.toml");
+    let t = std::fs::read_to_string("profiles/quick.toml").unwrap().replace("coated-plastic", "woven-textile");
+    std::fs::write(&other, t).unwrap();
+    let wrong = p("wrong.abtf");
+    ok(&["scan", "--profile", s(&other), "--part", "W1", "--out", s(&wrong)]);
+    fails(&["compare", "--golden", s(&golden), "--sample", s(&wrong), "--profile", "quick", "--out", s(&p("cmp-wrong"))], "register");
 }

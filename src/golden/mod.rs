@@ -64,9 +64,13 @@ pub struct GoldenOptions {
 
 impl GoldenOptions {
     /// Options for parts scanned with `profile`: its sensor as the noise
-    /// floor, bilinear warping, default registration.
+    /// floor, bilinear warping, registration bounds from the profile's
+    /// placement tolerance ([`RegisterOptions::for_profile`]).
     pub fn from_profile(profile: &Profile) -> Self {
-        Self::new(NoiseModel::from_profile(profile))
+        Self {
+            register: RegisterOptions::for_profile(profile),
+            ..Self::new(NoiseModel::from_profile(profile))
+        }
     }
 
     /// Options with `noise` as the floor, bilinear warping, default

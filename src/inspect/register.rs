@@ -269,6 +269,24 @@ impl Default for RegisterOptions {
 }
 
 impl RegisterOptions {
+    /// Bounds for parts scanned with `profile`: reference and sample are each
+    /// placed within the profile's placement tolerance
+    /// (`sim.placement_shift_px`, `sim.placement_rotation_deg`), so they can
+    /// differ by twice it; a margin on top, never less than the defaults.
+    pub fn for_profile(profile: &crate::profile::Profile) -> Self {
+        let d = Self::default();
+        Self {
+            max_shift_px: d
+                .max_shift_px
+                .max(2.0 * profile.sim.placement_shift_px + 4.0),
+            max_rotation_deg: d
+                .max_rotation_deg
+                .max(2.0 * profile.sim.placement_rotation_deg + 1.0)
+                .min(45.0),
+            ..d
+        }
+    }
+
     fn validate(&self) -> Result<(), RegisterError> {
         let bad = |name: &'static str, value: f64, why: &'static str| {
             Err(RegisterError::BadOption { name, value, why })
