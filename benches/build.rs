@@ -45,6 +45,29 @@ fn back_rotation(c: &mut Criterion) {
     g.finish();
 }
 
+/// The same comparison at a larger size (1024² frame, 704² ROI), where the
+/// plane no longer fits in L2 and memory traffic shows.
+fn back_rotation_large(c: &mut Criterion) {
+    let mut g = c.benchmark_group("back_rotation_704");
+    g.measurement_time(Duration::from_secs(3));
+    let roi = [160, 160, 704, 704];
+    for channels in [1u32, 3] {
+        let src = frame(1024, 1024, channels);
+        let mut out = vec![0.0f32; 704 * 704 * channels as usize];
+        g.throughput(Throughput::Elements(704 * 704));
+        g.bench_function(BenchmarkId::new("copy", channels), |b| {
+            b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
+        });
+        for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
+            let rot = BackRotation { center_px: [511.5, 511.5], rotary_deg: 37.0, roi_px: roi };
+            g.bench_function(BenchmarkId::new(format!("{method:?}").to_lowercase(), channels), |b| {
+                b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
 fn scan_build(c: &mut Criterion) {
     let mut g = c.benchmark_group("scan_build");
     g.sample_size(10);
@@ -69,5 +92,5 @@ fn scan_build(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, back_rotation, scan_build);
+criterion_group!(benches, back_rotation, back_rotation_large, scan_build);
 criterion_main!(benches);

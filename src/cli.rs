@@ -1,20 +1,24 @@
 //! Command-line front end (DESIGN.md "Command line", contract).
 
 use abtf_inspect::abtf::{self, AbtfReader, SampleType};
-use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
-use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
 use abtf_inspect::build::{BuildOptions, BuildReport, build_abtf};
+use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
+use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::profile::{Profile, Resample};
+use abtf_inspect::rig::FrameSource;
 use abtf_inspect::rig::folder::{FolderRig, TeeSource};
 use abtf_inspect::rig::sim::{DefectSpec, SimRig};
-use abtf_inspect::rig::FrameSource;
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
-#[command(name = "abtf-inspect", version, about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig)")]
+#[command(
+    name = "abtf-inspect",
+    version,
+    about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -184,13 +188,37 @@ fn run(cli: Cli) -> Result<Outcome> {
     };
     match command {
         Command::Demo { out, profile } => demo(out, &profile),
-        Command::Scan { profile, part, rig, seed, defects, keep_captures, truth, out } => {
+        Command::Scan {
+            profile,
+            part,
+            rig,
+            seed,
+            defects,
+            keep_captures,
+            truth,
+            out,
+        } => {
             let profile = load_profile(&profile)?;
-            let report = scan(&profile, &part, &rig, seed, &defects, keep_captures.as_deref(), truth.as_deref(), &out)?;
+            let report = scan(
+                &profile,
+                &part,
+                &rig,
+                seed,
+                &defects,
+                keep_captures.as_deref(),
+                truth.as_deref(),
+                &out,
+            )?;
             print_build(&report);
             Ok(Outcome::Ok)
         }
-        Command::Build { capture_dir, out, profile, resample, sample_type } => {
+        Command::Build {
+            capture_dir,
+            out,
+            profile,
+            resample,
+            sample_type,
+        } => {
             let profile = profile.as_deref().map(load_profile).transpose()?;
             let rig = FolderRig::open(&capture_dir, profile.as_ref())
                 .with_context(|| format!("cannot read capture folder {}", capture_dir.display()))?;
@@ -201,11 +229,18 @@ fn run(cli: Cli) -> Result<Outcome> {
             if let Some(s) = sample_type {
                 opts.sample_type = s.into();
             }
-            let report = build_abtf(&rig, &opts, &out).with_context(|| format!("cannot build {}", out.display()))?;
+            let report = build_abtf(&rig, &opts, &out)
+                .with_context(|| format!("cannot build {}", out.display()))?;
             print_build(&report);
             Ok(Outcome::Ok)
         }
-        Command::Golden { out, parts, extend, replace, profile } => {
+        Command::Golden {
+            out,
+            parts,
+            extend,
+            replace,
+            profile,
+        } => {
             let profile = match profile {
                 Some(p) => load_profile(&p)?,
                 None => profile_of(&parts[0])?,
@@ -230,7 +265,12 @@ fn run(cli: Cli) -> Result<Outcome> {
             );
             Ok(Outcome::Ok)
         }
-        Command::Compare { golden, sample, out, profile } => {
+        Command::Compare {
+            golden,
+            sample,
+            out,
+            profile,
+        } => {
             let profile = match profile {
                 Some(p) => load_profile(&p)?,
                 None => profile_of(&sample)?,
@@ -256,7 +296,8 @@ fn profile_of(abtf: &Path) -> Result<Profile> {
     if name.is_empty() {
         bail!("{} names no profile; pass --profile", abtf.display());
     }
-    Profile::resolve(name).with_context(|| format!("profile {name:?} of {} (pass --profile)", abtf.display()))
+    Profile::resolve(name)
+        .with_context(|| format!("profile {name:?} of {} (pass --profile)", abtf.display()))
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {
@@ -296,7 +337,10 @@ fn scan(
         let defect_args = defects;
         let defects = defects
             .iter()
-            .map(|d| d.parse::<DefectSpec>().with_context(|| format!("invalid --defect {d:?}")))
+            .map(|d| {
+                d.parse::<DefectSpec>()
+                    .with_context(|| format!("invalid --defect {d:?}"))
+            })
             .collect::<Result<Vec<_>>>()?;
         let specs = defects;
         let sim = SimRig::new(profile, part, seed, specs)?;
@@ -317,7 +361,9 @@ fn scan(
             }),
         );
         if let Some(path) = truth {
-            sim.truth_mask().save(path).with_context(|| format!("cannot write {}", path.display()))?;
+            sim.truth_mask()
+                .save(path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
         }
         build_from(&sim, &opts, keep_captures, out)
     } else if let Some(dir) = rig.strip_prefix("folder:") {
@@ -328,13 +374,20 @@ fn scan(
             .with_context(|| format!("cannot read capture folder {dir}"))?;
         build_from(&folder, &opts, keep_captures, out)
     } else if rig == "command" {
-        bail!("--rig command needs a [rig.command] profile section, which this build does not support yet");
+        bail!(
+            "--rig command needs a [rig.command] profile section, which this build does not support yet"
+        );
     } else {
         bail!("unknown --rig {rig:?}: expected sim, folder:DIR or command");
     }
 }
 
-fn build_from(src: &dyn FrameSource, opts: &BuildOptions, keep: Option<&Path>, out: &Path) -> Result<BuildReport> {
+fn build_from(
+    src: &dyn FrameSource,
+    opts: &BuildOptions,
+    keep: Option<&Path>,
+    out: &Path,
+) -> Result<BuildReport> {
     let report = match keep {
         Some(dir) => {
             let tee = TeeSource::new(src, dir)?;
@@ -365,7 +418,12 @@ fn print_build(r: &BuildReport) {
 }
 
 /// Compare one part and print the verdict and its defects.
-fn compare_part(golden: &Path, sample: &Path, profile: &Profile, out: &Path) -> Result<CompareResult> {
+fn compare_part(
+    golden: &Path,
+    sample: &Path,
+    profile: &Profile,
+    out: &Path,
+) -> Result<CompareResult> {
     let opts = CompareOptions::from_profile(profile);
     let r = compare(golden, sample, profile, out, &opts)?;
     let reg = &r.registration.golden_from_sample;
@@ -405,8 +463,10 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     let profile = load_profile(profile)?;
     let dir = match out {
         Some(d) => d,
-        None => PathBuf::from("reports")
-            .join(format!("demo-{}", chrono::Utc::now().format("%Y%m%dT%H%M%SZ"))),
+        None => PathBuf::from("reports").join(format!(
+            "demo-{}",
+            chrono::Utc::now().format("%Y%m%dT%H%M%SZ")
+        )),
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     println!(
@@ -430,7 +490,12 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     let mut gopts = GoldenOptions::from_profile(&profile);
     gopts.replace = true;
     let g = build_golden(&good, &golden, &gopts)?;
-    println!("golden model {}: {} parts in {:.2} s", golden.display(), g.part_count, g.seconds);
+    println!(
+        "golden model {}: {} parts in {:.2} s",
+        golden.display(),
+        g.part_count,
+        g.seconds
+    );
 
     let (w, h) = (profile.rig.roi.width as f64, profile.rig.roi.height as f64);
     let defects = vec![
@@ -440,15 +505,34 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
             0.35 * h,
             0.3 * w
         ),
-        format!("dent:x={:.0},y={:.0},radius={:.0}", 0.7 * w, 0.68 * h, (0.04 * w).max(4.0)),
+        format!(
+            "dent:x={:.0},y={:.0},radius={:.0}",
+            0.7 * w,
+            0.68 * h,
+            (0.04 * w).max(4.0)
+        ),
     ];
     let mut verdicts = Vec::new();
     for (part, seed, defects) in [("DAMAGED-1", 101u64, defects), ("GOOD-NEW-1", 102, vec![])] {
         let path = dir.join(format!("{part}.abtf"));
         let truth = (!defects.is_empty()).then(|| dir.join(format!("{part}.truth.png")));
-        let r = scan(&profile, part, "sim", seed, &defects, None, truth.as_deref(), &path)?;
+        let r = scan(
+            &profile,
+            part,
+            "sim",
+            seed,
+            &defects,
+            None,
+            truth.as_deref(),
+            &path,
+        )?;
         print_build(&r);
-        let result = compare_part(&golden, &path, &profile, &dir.join(format!("compare-{part}")))?;
+        let result = compare_part(
+            &golden,
+            &path,
+            &profile,
+            &dir.join(format!("compare-{part}")),
+        )?;
         verdicts.push((part, result.verdict));
     }
     println!();

@@ -14,12 +14,16 @@
 //! Speed: p is affine in (u, v): along a row it advances by the first column
 //! of M(R), (cos R, −sin R), so the inner loops step it, in 32.32 fixed
 //! point (integer adds, shifts and masks instead of float-to-int
-//! conversions). The kernels are generic over the channel count so the
-//! common 1- and 3-channel cases compile to fixed-size loops; the output is
-//! produced in 64 × 64 tiles so a tile's source footprint stays in cache;
-//! and in each row segment the run of positions whose taps all lie inside
-//! the frame (an interval, p being affine) skips the edge clamping. Samples
-//! that fall outside the frame take the nearest edge pixel (clamp to edge).
+//! conversions). The output is produced in 64 × 64 tiles so a tile's source
+//! footprint stays in cache, and in each row segment the run of positions
+//! whose taps all lie inside the frame (an interval, p being affine) skips
+//! the edge clamping. That interior run is where the time goes; it is done
+//! 8 output pixels at a time, by AVX2 where the CPU has it (gathers for one
+//! channel, one 128-bit load per tap and pixel for 3 and 4) and otherwise by
+//! a portable loop over the same chunks. Both compute every sample with the
+//! same operations in the same order as the one-pixel kernels, so the result
+//! does not depend on the CPU. Samples that fall outside the frame take the
+//! nearest edge pixel (clamp to edge).
 //!
 //! Exactness: for R a multiple of 90° the rotation uses exact 0/±1 entries, so
 //! a rotation centre on the pixel lattice or on half-pixels maps pixel centres
@@ -81,6 +85,11 @@ impl BackRotation {
     /// Raw-frame position p of ABTF pixel (u, v): p = c + M(R)(q − c).
     pub fn source_position(&self, u: f64, v: f64) -> [f64; 2] {
         let (cos, sin) = self.cos_sin();
+        self.position_with(cos, sin, u, v)
+    }
+
+    /// [`Self::source_position`] with (cos R, sin R) already evaluated.
+    fn position_with(&self, cos: f64, sin: f64, u: f64, v: f64) -> [f64; 2] {
         let [cx, cy] = self.center_px;
         let dx = self.roi_px[0] as f64 + u - cx;
         let dy = self.roi_px[1] as f64 + v - cy;
@@ -131,6 +140,17 @@ pub fn back_rotate(
     method: Resample,
     out: &mut [f32],
 ) -> Result<(), ResampleError> {
+    back_rotate_with(src, rot, method, out, Isa::best())
+}
+
+/// [`back_rotate`] with the interior loops of `isa`.
+fn back_rotate_with(
+    src: &ImageF32,
+    rot: &BackRotation,
+    method: Resample,
+    out: &mut [f32],
+    isa: Isa,
+) -> Result<(), ResampleError> {
     check_src(src)?;
     check_len(rot.plane_len(src.channels), out.len())?;
     if rot.roi_px[2] == 0 || rot.roi_px[3] == 0 {
@@ -141,10 +161,10 @@ pub fn back_rotate(
         return crop_copy(src, rot.roi_px, out);
     }
     match src.channels {
-        1 => dispatch::<1>(src, rot, method, out),
-        3 => dispatch::<3>(src, rot, method, out),
-        4 => dispatch::<4>(src, rot, method, out),
-        _ => dispatch::<0>(src, rot, method, out),
+        1 => dispatch::<1>(src, rot, method, out, isa),
+        3 => dispatch::<3>(src, rot, method, out, isa),
+        4 => dispatch::<4>(src, rot, method, out, isa),
+        _ => dispatch::<0>(src, rot, method, out, isa),
     }
     Ok(())
 }
@@ -178,6 +198,28 @@ fn check_len(expected: usize, got: usize) -> Result<(), ResampleError> {
         Ok(())
     } else {
         Err(ResampleError::BufferLength { expected, got })
+    }
+}
+
+/// Which instructions run the interior spans. `Avx2` is only ever built by
+/// [`Isa::best`] (or a test) after the CPU was found to have AVX2 and FMA.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl Isa {
+    /// The fastest set this CPU runs. `is_x86_feature_detected!` caches its
+    /// answer, so this is a load and a test after the first call.
+    fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Isa::Avx2;
+        }
+        Isa::Portable
     }
 }
 
@@ -258,10 +300,19 @@ fn catmull_rom(t: f32) -> [f32; 4] {
 /// may assume all taps inside, which holds for positions in
 /// [`LO`, `xmax − HI`] × [`LO`, `ymax − HI`] (`xmax = width − 1`).
 trait Kernel {
+    /// The method this kernel implements.
+    const METHOD: Resample;
     /// Smallest position whose taps are all inside.
     const LO: f64;
     /// Largest position whose taps are all inside is `max − HI`.
     const HI: f64;
+    /// The taps of a position lie in columns `origin(x) + TAP_LO ..=
+    /// origin(x) + TAP_HI`, and likewise for rows.
+    const TAP_LO: i64;
+    const TAP_HI: i64;
+    /// The origin pixel coordinate of a position (floor, or round for
+    /// nearest); monotone in the position.
+    fn origin(p: Fx) -> i64;
     fn sample<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize);
     fn sample_inside<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize);
 }
@@ -271,22 +322,30 @@ struct Bilinear;
 struct Bicubic;
 
 impl Kernel for Nearest {
+    const METHOD: Resample = Resample::Nearest;
     // Rounding: positions in [−0.5, max + 0.5) pick a pixel inside.
     const LO: f64 = 0.0;
     const HI: f64 = -0.5;
+    const TAP_LO: i64 = 0;
+    const TAP_HI: i64 = 0;
+
+    #[inline(always)]
+    fn origin(p: Fx) -> i64 {
+        // Round half up, so a position exactly between two pixels is deterministic.
+        p.wrapping_add(FX_HALF) >> 32
+    }
 
     #[inline(always)]
     fn sample<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize) {
         let ch = if C == 0 { ch } else { C };
-        // Round half up, so a position exactly between two pixels is deterministic.
-        let a = img.row((y + FX_HALF) >> 32) + img.col((x + FX_HALF) >> 32);
+        let a = img.row(Self::origin(y)) + img.col(Self::origin(x));
         out[..ch].copy_from_slice(&img.data[a..a + ch]);
     }
 
     #[inline(always)]
     fn sample_inside<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize) {
         let ch = if C == 0 { ch } else { C };
-        let a = ((y + FX_HALF) >> 32) as usize * img.stride + ((x + FX_HALF) >> 32) as usize * ch;
+        let a = Self::origin(y) as usize * img.stride + Self::origin(x) as usize * ch;
         out[..ch].copy_from_slice(&img.data[a..a + ch]);
     }
 }
@@ -303,8 +362,16 @@ fn lerp4<const C: usize>(d: &[f32], a: [usize; 4], tx: f32, ty: f32, out: &mut [
 }
 
 impl Kernel for Bilinear {
+    const METHOD: Resample = Resample::Bilinear;
     const LO: f64 = 0.0;
     const HI: f64 = 1.0;
+    const TAP_LO: i64 = 0;
+    const TAP_HI: i64 = 1;
+
+    #[inline(always)]
+    fn origin(p: Fx) -> i64 {
+        p >> 32
+    }
 
     #[inline(always)]
     fn sample<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize) {
@@ -383,8 +450,16 @@ fn cubic16(
 }
 
 impl Kernel for Bicubic {
+    const METHOD: Resample = Resample::Bicubic;
     const LO: f64 = 1.0;
     const HI: f64 = 2.0;
+    const TAP_LO: i64 = -1;
+    const TAP_HI: i64 = 2;
+
+    #[inline(always)]
+    fn origin(p: Fx) -> i64 {
+        p >> 32
+    }
 
     #[inline(always)]
     fn sample<const C: usize>(img: &Src<'_>, x: Fx, y: Fx, out: &mut [f32], ch: usize) {
@@ -438,11 +513,17 @@ impl Kernel for Bicubic {
     }
 }
 
-fn dispatch<const C: usize>(src: &ImageF32, rot: &BackRotation, method: Resample, out: &mut [f32]) {
+fn dispatch<const C: usize>(
+    src: &ImageF32,
+    rot: &BackRotation,
+    method: Resample,
+    out: &mut [f32],
+    isa: Isa,
+) {
     match method {
-        Resample::Nearest => rows::<C, Nearest>(src, rot, out),
-        Resample::Bilinear => rows::<C, Bilinear>(src, rot, out),
-        Resample::Bicubic => rows::<C, Bicubic>(src, rot, out),
+        Resample::Nearest => rows::<C, Nearest>(src, rot, out, isa),
+        Resample::Bilinear => rows::<C, Bilinear>(src, rot, out, isa),
+        Resample::Bicubic => rows::<C, Bicubic>(src, rot, out, isa),
     }
 }
 
@@ -474,15 +555,258 @@ fn affine_range(a: f64, b: f64, lo: f64, hi: f64, n: usize) -> (usize, usize) {
     (start, end.max(start))
 }
 
+/// Consecutive sample positions along a row: pixel i of the span is at
+/// (x + i·sx, y + i·sy), 32.32 fixed point.
+#[derive(Debug, Clone, Copy)]
+struct Span {
+    x: Fx,
+    y: Fx,
+    sx: Fx,
+    sy: Fx,
+    /// Number of pixels.
+    n: usize,
+}
+
+impl Span {
+    /// Position of pixel `i`. Wrapping: absurd centres saturate in
+    /// [`to_fx`], and then the positions are nonsense (clamped to the edge)
+    /// rather than a panic.
+    #[inline(always)]
+    fn at(&self, i: usize) -> (Fx, Fx) {
+        let i = i as Fx;
+        (
+            self.x.wrapping_add(i.wrapping_mul(self.sx)),
+            self.y.wrapping_add(i.wrapping_mul(self.sy)),
+        )
+    }
+
+    /// The sub-span of pixels `a..b`.
+    fn sub(&self, a: usize, b: usize) -> Span {
+        let (x, y) = self.at(a);
+        Span {
+            x,
+            y,
+            n: b - a,
+            ..*self
+        }
+    }
+}
+
+/// Inclusive column and row ranges `([c0, c1], [r0, r1])` of all taps of
+/// the pixels `s..e` (e > s) of `sp`. Exact: the fixed-point positions are
+/// affine in the pixel index, so their origins are monotone and the extremes
+/// lie at the two ends.
+#[inline(always)]
+fn taps_range<K: Kernel>(sp: &Span, s: usize, e: usize) -> ([i64; 2], [i64; 2]) {
+    let (x0, y0) = sp.at(s);
+    let (x1, y1) = sp.at(e - 1);
+    let (ox0, ox1) = (K::origin(x0), K::origin(x1));
+    let (oy0, oy1) = (K::origin(y0), K::origin(y1));
+    (
+        [ox0.min(ox1) + K::TAP_LO, ox0.max(ox1) + K::TAP_HI],
+        [oy0.min(oy1) + K::TAP_LO, oy0.max(oy1) + K::TAP_HI],
+    )
+}
+
+impl Src<'_> {
+    /// Whether the tap ranges of [`taps_range`] lie inside the image.
+    #[inline(always)]
+    fn holds(&self, (cols, rows): ([i64; 2], [i64; 2])) -> bool {
+        cols[0] >= 0 && cols[1] <= self.xmax && rows[0] >= 0 && rows[1] <= self.ymax
+    }
+}
+
+/// The interior loops chosen for one call, with what they precompute.
+#[derive(Clone, Copy)]
+enum Accel {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2(avx2::Steps),
+}
+
+impl Accel {
+    fn new(isa: Isa, sx: Fx, sy: Fx) -> Self {
+        match isa {
+            Isa::Portable => Accel::Portable,
+            // SAFETY: `Isa::Avx2` exists only where AVX2 and FMA were detected.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => Accel::Avx2(unsafe { avx2::Steps::new(sx, sy) }),
+        }
+    }
+}
+
+/// Sample the interior span `sp` (every tap inside the image, as computed by
+/// [`rows`]) into `out` (`sp.n` pixels): the chunked loops take what they
+/// can, the one-pixel kernel the rest.
+#[inline(always)]
+fn interior<const C: usize, K: Kernel>(
+    img: &Src<'_>,
+    sp: Span,
+    out: &mut [f32],
+    ch: usize,
+    accel: &Accel,
+) {
+    let done = if matches!(C, 1 | 3 | 4) {
+        match accel {
+            Accel::Portable => portable::span::<C, K>(img, sp, out),
+            // SAFETY: `Accel::Avx2` is only built for a CPU with AVX2 and FMA.
+            #[cfg(target_arch = "x86_64")]
+            Accel::Avx2(steps) => unsafe { avx2::span::<C, K>(img, sp, out, steps) },
+        }
+    } else {
+        0
+    };
+    for (i, px) in out.chunks_exact_mut(ch).enumerate().skip(done) {
+        let (x, y) = sp.at(i);
+        K::sample_inside::<C>(img, x, y, px, ch);
+    }
+}
+
+/// Where row v of the plane starts (u = 0, fixed point) and which of its
+/// pixels have all taps inside the image.
+#[derive(Debug, Clone, Copy, Default)]
+struct RowStart {
+    x: Fx,
+    y: Fx,
+    inside: (usize, usize),
+}
+
+/// The source lines a tile will read, fetched towards the cache a slice at a
+/// time while the tile before it is produced. Why: a tile's source footprint
+/// is a rotated square, walked diagonally, which the hardware prefetchers do
+/// not follow; on a frame larger than the cache every new line is then a
+/// miss waited for one at a time, and that, not arithmetic, bounds large
+/// multi-channel frames. Only x86-64 prefetches; elsewhere this does nothing.
+struct Prefetch {
+    /// The tile's source parallelogram as 4 edges: start, direction, 1/dy.
+    edges: [([f64; 2], [f64; 2], f64); 4],
+    /// Source rows the taps can touch, inclusive, clamped to the image.
+    rows: (i64, i64),
+    /// Tap extent of the kernel (see [`Kernel::TAP_LO`]).
+    taps: (i64, i64),
+}
+
+impl Prefetch {
+    /// The footprint of plane pixels [u0, u1] × [v0, v1] (inclusive).
+    fn new<K: Kernel>(
+        img: &Src<'_>,
+        rot: &BackRotation,
+        cs: (f64, f64),
+        [u0, u1]: [usize; 2],
+        [v0, v1]: [usize; 2],
+    ) -> Self {
+        let p = |u: usize, v: usize| rot.position_with(cs.0, cs.1, u as f64, v as f64);
+        let corners = [p(u0, v0), p(u1, v0), p(u1, v1), p(u0, v1)];
+        let edges = std::array::from_fn(|k| {
+            let (a, b) = (corners[k], corners[(k + 1) % 4]);
+            let d = [b[0] - a[0], b[1] - a[1]];
+            (a, d, if d[1] == 0.0 { 0.0 } else { 1.0 / d[1] })
+        });
+        let ys = corners.map(|c| c[1]);
+        let ylo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+        let yhi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        // Rounding (nearest) reaches half a pixel further than the floor.
+        let r0 = (ylo.floor() as i64 + K::TAP_LO - 1).max(0);
+        let r1 = (yhi.floor() as i64 + K::TAP_HI + 1).min(img.ymax);
+        Prefetch {
+            edges,
+            rows: (r0, r1),
+            taps: (K::TAP_LO, K::TAP_HI),
+        }
+    }
+
+    /// The x extent of the parallelogram within the slab y0 ≤ y ≤ y1.
+    fn slab(&self, y0: f64, y1: f64) -> Option<(f64, f64)> {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &(a, d, inv) in &self.edges {
+            let (t0, t1) = if inv == 0.0 {
+                if a[1] < y0 || a[1] > y1 {
+                    continue;
+                }
+                (0.0, 1.0)
+            } else {
+                let (p, q) = ((y0 - a[1]) * inv, (y1 - a[1]) * inv);
+                (p.min(q).max(0.0), p.max(q).min(1.0))
+            };
+            if t0 <= t1 {
+                for t in [t0, t1] {
+                    let x = a[0] + t * d[0];
+                    lo = lo.min(x);
+                    hi = hi.max(x);
+                }
+            }
+        }
+        (lo <= hi).then_some((lo, hi))
+    }
+
+    /// Fetch slice `k` of `parts` of the footprint's rows.
+    fn part(&self, img: &Src<'_>, k: usize, parts: usize) {
+        let (r0, r1) = self.rows;
+        if r1 < r0 || parts == 0 {
+            return;
+        }
+        let n = (r1 - r0 + 1) as usize;
+        let (a, b) = (n * k / parts, n * (k + 1) / parts);
+        let (tlo, thi) = self.taps;
+        for r in r0 + a as i64..r0 + b as i64 {
+            // Positions whose taps reach row r have origins in
+            // [r − TAP_HI, r − TAP_LO]; one more pixel for rounding.
+            let Some((x0, x1)) = self.slab((r - thi - 1) as f64, (r - tlo + 1) as f64) else {
+                continue;
+            };
+            let c0 = (x0.floor() as i64 + tlo - 1).clamp(0, img.xmax) as usize;
+            let c1 = (x1.floor() as i64 + thi + 1).clamp(0, img.xmax) as usize;
+            let row = r as usize * img.stride;
+            prefetch_range(img.data, row + c0 * img.ch, row + (c1 + 1) * img.ch);
+        }
+    }
+}
+
+/// Prefetch the cache lines of `data[start..end]` (clamped) into L2.
+#[inline]
+fn prefetch_range(data: &[f32], start: usize, end: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+        const LINE: usize = 64 / std::mem::size_of::<f32>();
+        let end = end.min(data.len());
+        let mut i = start - start % LINE;
+        while i < end {
+            // A prefetch is only a hint: it never faults and changes no
+            // memory; the index is inside `data`, so is the pointer.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(data.as_ptr().add(i).cast()) };
+            i += LINE;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (data, start, end);
+}
+
+/// The positions of row v of the plane, as the kernels step them.
+fn row_span(rot: &BackRotation, (cos, sin): (f64, f64), v: usize, width: usize) -> Span {
+    let [x0, y0] = rot.position_with(cos, sin, 0.0, v as f64);
+    Span {
+        x: to_fx(x0),
+        y: to_fx(y0),
+        sx: to_fx(cos),
+        sy: to_fx(-sin),
+        n: width,
+    }
+}
+
 /// The tiled row loop: p(u, v) = p(0, v) + u·(cos R, −sin R). In each row
 /// segment the positions whose taps all fall inside the image (an interval,
-/// since p is affine in u) skip the edge clamping.
+/// since p is affine in u) skip the edge clamping. Row starts and interior
+/// ranges are computed once per row for the whole width; stepping from u = 0
+/// in fixed point drifts by at most u·2⁻³³ px (2·10⁻⁶ px at u = 16k), far
+/// below the interior margin and any visible effect.
 #[inline(always)]
-fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut [f32]) {
+fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut [f32], isa: Isa) {
     let img = Src::new(src);
     let ch = if C == 0 { img.ch } else { C };
     let (cos, sin) = rot.cos_sin();
-    let (step_x, step_y) = (to_fx(cos), to_fx(-sin));
+    let (sx, sy) = (to_fx(cos), to_fx(-sin));
+    let accel = Accel::new(isa, sx, sy);
     let (width, height) = (rot.roi_px[2] as usize, rot.roi_px[3] as usize);
     let (xlo, xhi) = (
         K::LO + INSIDE_MARGIN,
@@ -492,32 +816,592 @@ fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut
         K::LO + INSIDE_MARGIN,
         img.ymax as f64 - K::HI - INSIDE_MARGIN,
     );
+    let mut band = [RowStart::default(); TILE];
     for v0 in (0..height).step_by(TILE) {
+        let v1 = (v0 + TILE).min(height);
+        for (r, v) in band.iter_mut().zip(v0..v1) {
+            let [x0, y0] = rot.position_with(cos, sin, 0.0, v as f64);
+            let (xa, xb) = affine_range(x0, cos, xlo, xhi, width);
+            let (ya, yb) = affine_range(y0, -sin, ylo, yhi, width);
+            let a = xa.max(ya);
+            let row = row_span(rot, (cos, sin), v, width);
+            *r = RowStart {
+                x: row.x,
+                y: row.y,
+                inside: (a, xb.min(yb).max(a)),
+            };
+        }
         for u0 in (0..width).step_by(TILE) {
             let n = TILE.min(width - u0);
-            for v in v0..(v0 + TILE).min(height) {
-                let [x0, y0] = rot.source_position(u0 as f64, v as f64);
-                let (xa, xb) = affine_range(x0, cos, xlo, xhi, n);
-                let (ya, yb) = affine_range(y0, -sin, ylo, yhi, n);
-                let a = xa.max(ya);
-                let b = xb.min(yb).max(a);
+            // The next tile: to the right, or the first of the next band.
+            let next = if u0 + TILE < width {
+                Some(([u0 + TILE, (u0 + 2 * TILE).min(width) - 1], [v0, v1 - 1]))
+            } else if v1 < height {
+                Some(([0, TILE.min(width) - 1], [v1, (v1 + TILE).min(height) - 1]))
+            } else {
+                None
+            };
+            let ahead = next.map(|(us, vs)| Prefetch::new::<K>(&img, rot, (cos, sin), us, vs));
+            for (k, (r, v)) in band.iter().zip(v0..v1).enumerate() {
+                if let Some(p) = &ahead {
+                    p.part(&img, k, v1 - v0);
+                }
+                let sp = Span {
+                    x: r.x,
+                    y: r.y,
+                    sx,
+                    sy,
+                    n: width,
+                }
+                .sub(u0, u0 + n);
+                let a = r.inside.0.clamp(u0, u0 + n) - u0;
+                let b = r.inside.1.clamp(u0, u0 + n) - u0;
                 let start = (v * width + u0) * ch;
                 let seg = &mut out[start..start + n * ch];
                 let (head, rest) = seg.split_at_mut(a * ch);
                 let (mid, tail) = rest.split_at_mut((b - a) * ch);
-                let (fx0, fy0) = (to_fx(x0), to_fx(y0));
-                let at = |i: usize| (fx0 + i as Fx * step_x, fy0 + i as Fx * step_y);
                 for (i, px) in head.chunks_exact_mut(ch).enumerate() {
-                    let (x, y) = at(i);
+                    let (x, y) = sp.at(i);
                     K::sample::<C>(&img, x, y, px, ch);
                 }
-                for (i, px) in mid.chunks_exact_mut(ch).enumerate() {
-                    let (x, y) = at(a + i);
-                    K::sample_inside::<C>(&img, x, y, px, ch);
-                }
+                interior::<C, K>(&img, sp.sub(a, b), mid, ch, &accel);
                 for (i, px) in tail.chunks_exact_mut(ch).enumerate() {
-                    let (x, y) = at(b + i);
+                    let (x, y) = sp.at(b + i);
                     K::sample::<C>(&img, x, y, px, ch);
+                }
+            }
+        }
+    }
+}
+
+/// The interior spans without target-specific instructions: chunks of 8
+/// pixels, first their offsets and fractions, then the taps, then the
+/// arithmetic, each a loop over the 8 lanes the compiler can vectorise.
+/// Only bilinear has one; the other kernels keep their one-pixel loop.
+mod portable {
+    use super::{Bilinear, Fx, Kernel, Resample, Span, Src, split, taps_range};
+
+    /// Lanes per chunk.
+    const L: usize = 8;
+
+    /// Pixels of `out` done, from the start (the caller does the rest).
+    #[inline(always)]
+    pub(super) fn span<const C: usize, K: Kernel>(
+        img: &Src<'_>,
+        sp: Span,
+        out: &mut [f32],
+    ) -> usize {
+        match K::METHOD {
+            Resample::Bilinear => bilinear::<C>(img, sp, out),
+            Resample::Nearest | Resample::Bicubic => 0,
+        }
+    }
+
+    #[inline(always)]
+    fn bilinear<const C: usize>(img: &Src<'_>, sp: Span, out: &mut [f32]) -> usize {
+        let m = sp.n / L * L;
+        // Every tap of the chunks inside the image, checked exactly on the
+        // fixed-point positions themselves (not only by the float interior
+        // range): this is what makes the unchecked reads below sound.
+        if m == 0 || !img.holds(taps_range::<Bilinear>(&sp, 0, m)) || out.len() < m * C {
+            return 0;
+        }
+        let (d, s) = (img.data, img.stride);
+        for (j, dst) in out[..m * C].chunks_exact_mut(L * C).enumerate() {
+            let mut off = [0usize; L];
+            let mut tx = [0f32; L];
+            let mut ty = [0f32; L];
+            for l in 0..L {
+                let (x, y): (Fx, Fx) = sp.at(j * L + l);
+                let (ix, fx) = split(x);
+                let (iy, fy) = split(y);
+                off[l] = iy as usize * s + ix as usize * C;
+                tx[l] = fx;
+                ty[l] = fy;
+            }
+            for k in 0..C {
+                let mut p = [[0f32; L]; 4];
+                for l in 0..L {
+                    let o = off[l] + k;
+                    // SAFETY: the taps (ix..=ix + 1, iy..=iy + 1) of every
+                    // position of the chunk lie inside the image (checked
+                    // above), so o + s + C ≤ (ymax·width + xmax)·C + k < len.
+                    unsafe {
+                        p[0][l] = *d.get_unchecked(o);
+                        p[1][l] = *d.get_unchecked(o + C);
+                        p[2][l] = *d.get_unchecked(o + s);
+                        p[3][l] = *d.get_unchecked(o + s + C);
+                    }
+                }
+                for l in 0..L {
+                    // The operations and order of `Bilinear::sample_inside`.
+                    let t = p[0][l] + tx[l] * (p[1][l] - p[0][l]);
+                    let b = p[2][l] + tx[l] * (p[3][l] - p[2][l]);
+                    dst[l * C + k] = t + ty[l] * (b - t);
+                }
+            }
+        }
+        m
+    }
+}
+
+/// The interior spans with AVX2, 8 output pixels per chunk. Lanes hold the
+/// exact 32.32 positions of the scalar path as two 32-bit words, so floors,
+/// fractions and every sample come out bit for bit as in the one-pixel
+/// kernels. One channel gathers its taps (bilinear: the two taps of a row
+/// as one 64-bit element); 3 and 4 channels load each tap pixel as one
+/// 128-bit vector, two pixels per 256-bit register. Before reading anything
+/// a span checks, on the fixed-point positions themselves, that every read
+/// lies inside the image.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Bicubic, Bilinear, Fx, Kernel, Nearest, Resample, Span, Src, taps_range};
+    use std::arch::x86_64::*;
+
+    /// One coordinate of the lane positions: the ramp l·step (l = 0..8) and
+    /// the advance by 8 steps, each as low words and high words + 1 (the
+    /// form [`add_fx`] takes).
+    #[derive(Clone, Copy)]
+    struct Axis {
+        ramp_lo: __m256i,
+        ramp_hi1: __m256i,
+        adv_lo: __m256i,
+        adv_hi1: __m256i,
+    }
+
+    /// Per-call constants of the lane positions.
+    #[derive(Clone, Copy)]
+    pub(super) struct Steps {
+        x: Axis,
+        y: Axis,
+    }
+
+    impl Steps {
+        /// # Safety
+        /// The CPU has AVX2 and FMA.
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn new(sx: Fx, sy: Fx) -> Self {
+            Steps {
+                x: axis(sx),
+                y: axis(sy),
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn axis(step: Fx) -> Axis {
+        let ramp: [Fx; 8] = std::array::from_fn(|l| (l as Fx).wrapping_mul(step));
+        let lo = ramp.map(|r| r as u32 as i32);
+        let hi1 = ramp.map(|r| ((r >> 32) as i32).wrapping_add(1));
+        let adv = step.wrapping_mul(8);
+        Axis {
+            ramp_lo: load8(&lo),
+            ramp_hi1: load8(&hi1),
+            adv_lo: _mm256_set1_epi32(adv as u32 as i32),
+            adv_hi1: _mm256_set1_epi32(((adv >> 32) as i32).wrapping_add(1)),
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn load8(a: &[i32; 8]) -> __m256i {
+        // SAFETY: reads the 32 bytes of `a`.
+        unsafe { _mm256_loadu_si256(a.as_ptr().cast()) }
+    }
+
+    /// Eight 32.32 positions: low words (unsigned) and high words (the
+    /// floor, wrapping; only differences of in-image values are used).
+    #[derive(Clone, Copy)]
+    struct Lanes {
+        lo: __m256i,
+        hi: __m256i,
+    }
+
+    /// a + b with b as (low words, high words + 1). The low words add
+    /// modulo 2³² and carried iff their sum is below b's low word
+    /// (unsigned), i.e. iff min(sum, b_lo) ≠ b_lo; that compare is −1 where
+    /// nothing carried, which takes the + 1 back.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn add_fx(a_lo: __m256i, a_hi: __m256i, b_lo: __m256i, b_hi1: __m256i) -> Lanes {
+        let lo = _mm256_add_epi32(a_lo, b_lo);
+        let no_carry = _mm256_cmpeq_epi32(_mm256_min_epu32(lo, b_lo), b_lo);
+        let hi = _mm256_add_epi32(_mm256_add_epi32(a_hi, b_hi1), no_carry);
+        Lanes { lo, hi }
+    }
+
+    /// The positions start + l·step, l = 0..8.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn lanes(start: Fx, a: &Axis) -> Lanes {
+        let lo = _mm256_set1_epi32(start as u32 as i32);
+        let hi = _mm256_set1_epi32((start >> 32) as i32);
+        add_fx(lo, hi, a.ramp_lo, a.ramp_hi1)
+    }
+
+    /// The same lanes 8 pixels further on.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn advance(p: Lanes, a: &Axis) -> Lanes {
+        add_fx(p.lo, p.hi, a.adv_lo, a.adv_hi1)
+    }
+
+    /// The fraction of `split`: the top 24 bits of the low word.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn frac(p: Lanes) -> __m256 {
+        let top = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(p.lo));
+        _mm256_mul_ps(top, _mm256_set1_ps(1.0 / (1u32 << 24) as f32))
+    }
+
+    /// The origin of `Nearest` ((p + ½) >> 32): the high word, plus one
+    /// where the low word is at least ½ (its sign bit).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn round(p: Lanes) -> __m256i {
+        _mm256_sub_epi32(p.hi, _mm256_srai_epi32::<31>(p.lo))
+    }
+
+    /// `catmull_rom` on 8 lanes, the same operations in the same order.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn catmull_rom8(t: __m256) -> [__m256; 4] {
+        let c = _mm256_set1_ps;
+        let (t2, h) = (_mm256_mul_ps(t, t), c(0.5));
+        let t3 = _mm256_mul_ps(t2, t);
+        let neg_t3 = _mm256_xor_ps(t3, c(-0.0));
+        [
+            _mm256_mul_ps(
+                h,
+                _mm256_sub_ps(_mm256_add_ps(neg_t3, _mm256_mul_ps(c(2.0), t2)), t),
+            ),
+            _mm256_mul_ps(
+                h,
+                _mm256_add_ps(
+                    _mm256_sub_ps(_mm256_mul_ps(c(3.0), t3), _mm256_mul_ps(c(5.0), t2)),
+                    c(2.0),
+                ),
+            ),
+            _mm256_mul_ps(
+                h,
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(c(-3.0), t3), _mm256_mul_ps(c(4.0), t2)),
+                    t,
+                ),
+            ),
+            _mm256_mul_ps(h, _mm256_sub_ps(t3, t2)),
+        ]
+    }
+
+    /// What the chunks of one span read: `base` is the first sample of the
+    /// top tap row `r0`; all offsets from it are below `rows · stride`,
+    /// which fits in an i32.
+    struct Frame {
+        base: *const f32,
+        /// The smallest origin row (r0 − TAP_LO), for relative rows.
+        origin_row0: __m256i,
+        stride: __m256i,
+        stride_px: usize,
+        /// Three channels read one sample past each tap pixel (128-bit
+        /// loads); that can leave the image only at its very last pixel.
+        risky: bool,
+    }
+
+    impl Frame {
+        /// Offsets from `base` of the first tap (origin + TAP_LO in both
+        /// axes) of each lane.
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        fn offsets<const C: usize, K: Kernel>(&self, col: __m256i, row: __m256i) -> __m256i {
+            let rel = _mm256_sub_epi32(row, self.origin_row0);
+            let r = _mm256_mullo_epi32(rel, self.stride);
+            let col = if K::TAP_LO == 0 {
+                col
+            } else {
+                _mm256_add_epi32(col, _mm256_set1_epi32(K::TAP_LO as i32))
+            };
+            let c = match C {
+                1 => col,
+                3 => _mm256_add_epi32(col, _mm256_slli_epi32::<1>(col)),
+                4 => _mm256_slli_epi32::<2>(col),
+                _ => _mm256_mullo_epi32(col, _mm256_set1_epi32(C as i32)),
+            };
+            _mm256_add_epi32(r, c)
+        }
+    }
+
+    /// Whether 128-bit loads at the tap pixels of `range` read past the end
+    /// of a 3-channel image (the sample after the last tap pixel).
+    fn overreads(img: &Src<'_>, (cols, rows): ([i64; 2], [i64; 2])) -> bool {
+        rows[1] as usize * img.stride + (cols[1] as usize + 1) * 3 >= img.data.len()
+    }
+
+    /// The frame of `sp`, or None where a tap would leave the image (never,
+    /// for spans from `rows`) or the offsets would not fit an i32.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn frame<const C: usize, K: Kernel>(img: &Src<'_>, sp: &Span) -> Option<Frame> {
+        let range = taps_range::<K>(sp, 0, sp.n);
+        if !img.holds(range) {
+            return None;
+        }
+        let (_, [r0, r1]) = range;
+        let rows = (r1 - r0 + 1) as usize;
+        if rows.checked_mul(img.stride)? > i32::MAX as usize {
+            return None;
+        }
+        Some(Frame {
+            // SAFETY: 0 ≤ r0 ≤ ymax, so the row starts inside the data.
+            base: unsafe { img.data.as_ptr().add(r0 as usize * img.stride) },
+            origin_row0: _mm256_set1_epi32((r0 - K::TAP_LO) as i32),
+            stride: _mm256_set1_epi32(img.stride as i32),
+            stride_px: img.stride,
+            risky: C == 3 && overreads(img, range),
+        })
+    }
+
+    /// Sample the interior span `sp` into `out`; returns how many pixels,
+    /// from the start, are done (all of them unless the span is shorter than
+    /// a chunk, has an unsupported channel count, or comes near the last
+    /// pixel of a 3-channel image). Chunks are consecutive from pixel 0, and
+    /// a last chunk ends at `sp.n`, overlapping its predecessor where `sp.n`
+    /// is not a multiple of 8 (it writes the same values again).
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn span<const C: usize, K: Kernel>(
+        img: &Src<'_>,
+        sp: Span,
+        out: &mut [f32],
+        st: &Steps,
+    ) -> usize {
+        if !matches!(C, 1 | 3 | 4) || sp.n < 8 || out.len() < sp.n * C {
+            return 0;
+        }
+        let Some(fr) = frame::<C, K>(img, &sp) else {
+            return 0;
+        };
+        let full = sp.n / 8;
+        let chunks = full + usize::from(sp.n % 8 != 0);
+        let (mut px, mut py) = (lanes(sp.x, &st.x), lanes(sp.y, &st.y));
+        let mut done = 0;
+        for j in 0..chunks {
+            let s = if j < full { 8 * j } else { sp.n - 8 };
+            if j == full {
+                let (x, y) = sp.at(s);
+                (px, py) = (lanes(x, &st.x), lanes(y, &st.y));
+            }
+            if fr.risky && overreads(img, taps_range::<K>(&sp, s, s + 8)) {
+                return done;
+            }
+            let last = s + 8 == sp.n;
+            // SAFETY: s + 8 ≤ sp.n and out holds sp.n·C samples; the chunk
+            // functions write pixels s..s + 8 and, for 3 channels and not
+            // `last`, the first sample of pixel s + 8 (< sp.n). Their reads
+            // are inside the image: `frame` checked every tap of the span,
+            // and the extra sample of 3 channels was checked just above.
+            unsafe {
+                let o = out.as_mut_ptr().add(s * C);
+                match K::METHOD {
+                    Resample::Nearest => nearest::<C>(&fr, px, py, o, last),
+                    Resample::Bilinear => bilinear::<C>(&fr, px, py, o, last),
+                    Resample::Bicubic => bicubic::<C>(&fr, px, py, o, last),
+                }
+            }
+            done = s + 8;
+            (px, py) = (advance(px, &st.x), advance(py, &st.y));
+        }
+        done
+    }
+
+    /// Store the pixel in lanes 0..C of `v` at `o`: all 4 lanes (for 3
+    /// channels the 4th lands on the next pixel's first sample, which is
+    /// written after), or exactly 3 where `last`.
+    ///
+    /// # Safety
+    /// `o` is valid for 4 samples, or for C where `last`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store_px<const C: usize>(o: *mut f32, v: __m128, last: bool) {
+        // SAFETY: the caller's.
+        unsafe {
+            if C == 3 && last {
+                _mm_maskstore_ps(o, _mm_setr_epi32(-1, -1, -1, 0), v);
+            } else {
+                _mm_storeu_ps(o, v);
+            }
+        }
+    }
+
+    /// Store two pixels, lanes 0..C and 4..4 + C of `v`, at `o`.
+    ///
+    /// # Safety
+    /// As [`store_px`], for 2·C samples (+ 1 for 3 channels unless `last`).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store_pair<const C: usize>(o: *mut f32, v: __m256, last: bool) {
+        // SAFETY: the caller's.
+        unsafe {
+            if C == 4 {
+                _mm256_storeu_ps(o, v);
+            } else {
+                _mm_storeu_ps(o, _mm256_castps256_ps128(v));
+                store_px::<C>(o.add(C), _mm256_extractf128_ps::<1>(v), last);
+            }
+        }
+    }
+
+    /// Lane offsets as an array, for per-pixel loads.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn to_array(v: __m256i) -> [usize; 8] {
+        let mut a = [0i32; 8];
+        // SAFETY: writes the 32 bytes of `a`.
+        unsafe { _mm256_storeu_si256(a.as_mut_ptr().cast(), v) };
+        // Offsets are non-negative (relative rows and columns are).
+        a.map(|o| o as usize)
+    }
+
+    /// Lanes (q, q, q, q, q + 1, …) of `v`: the values of pixels q and q + 1,
+    /// each across one 128-bit half.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn pair_lanes(v: __m256, q: i32) -> __m256 {
+        let (a, b) = (2 * q, 2 * q + 1);
+        _mm256_permutevar8x32_ps(v, _mm256_setr_epi32(a, a, a, a, b, b, b, b))
+    }
+
+    /// # Safety
+    /// As for the calls in [`span`].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn nearest<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
+        let off = fr.offsets::<C, Nearest>(round(px), round(py));
+        // SAFETY: reads at tap pixels inside the image (the caller's), writes
+        // as documented in `span`.
+        unsafe {
+            if C == 1 {
+                _mm256_storeu_ps(o, _mm256_i32gather_ps::<4>(fr.base, off));
+            } else {
+                let idx = to_array(off);
+                for (l, &i) in idx.iter().enumerate() {
+                    let v = _mm_loadu_ps(fr.base.add(i));
+                    store_px::<C>(o.add(l * C), v, last && l == 7);
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// As for the calls in [`span`].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn bilinear<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
+        let off = fr.offsets::<C, Bilinear>(px.hi, py.hi);
+        let (tx, ty) = (frac(px), frac(py));
+        // The operations and order of `Bilinear::sample_inside`.
+        let lerp = |a: __m256, b: __m256, t: __m256| {
+            _mm256_add_ps(a, _mm256_mul_ps(t, _mm256_sub_ps(b, a)))
+        };
+        // SAFETY: reads at tap pixels inside the image (the caller's), writes
+        // as documented in `span`.
+        unsafe {
+            if C == 1 {
+                // The two taps of a row are adjacent: one 64-bit element.
+                // Lanes are gathered in the order 0 1 4 5 | 2 3 6 7, so the
+                // even/odd shuffles below give the taps in lane order.
+                let perm = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+                let perm = _mm256_permutevar8x32_epi32(off, perm);
+                let (a, b) = (
+                    _mm256_castsi256_si128(perm),
+                    _mm256_extracti128_si256::<1>(perm),
+                );
+                let s = _mm_set1_epi32(fr.stride_px as i32);
+                let base = fr.base.cast::<f64>();
+                let top_a = _mm256_castpd_ps(_mm256_i32gather_pd::<4>(base, a));
+                let top_b = _mm256_castpd_ps(_mm256_i32gather_pd::<4>(base, b));
+                let bot_a = _mm256_castpd_ps(_mm256_i32gather_pd::<4>(base, _mm_add_epi32(a, s)));
+                let bot_b = _mm256_castpd_ps(_mm256_i32gather_pd::<4>(base, _mm_add_epi32(b, s)));
+                let p00 = _mm256_shuffle_ps::<0x88>(top_a, top_b);
+                let p01 = _mm256_shuffle_ps::<0xdd>(top_a, top_b);
+                let p10 = _mm256_shuffle_ps::<0x88>(bot_a, bot_b);
+                let p11 = _mm256_shuffle_ps::<0xdd>(bot_a, bot_b);
+                let (t, b) = (lerp(p00, p01, tx), lerp(p10, p11, tx));
+                _mm256_storeu_ps(o, lerp(t, b, ty));
+            } else {
+                let idx = to_array(off);
+                let s = fr.stride_px;
+                for q in 0..4 {
+                    let (a0, a1) = (fr.base.add(idx[2 * q]), fr.base.add(idx[2 * q + 1]));
+                    let tl = _mm256_loadu2_m128(a1, a0);
+                    let tr = _mm256_loadu2_m128(a1.add(C), a0.add(C));
+                    let bl = _mm256_loadu2_m128(a1.add(s), a0.add(s));
+                    let br = _mm256_loadu2_m128(a1.add(s + C), a0.add(s + C));
+                    let (wx, wy) = (pair_lanes(tx, q as i32), pair_lanes(ty, q as i32));
+                    let (t, b) = (lerp(tl, tr, wx), lerp(bl, br, wx));
+                    store_pair::<C>(o.add(2 * q * C), lerp(t, b, wy), last && q == 3);
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// As for the calls in [`span`].
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn bicubic<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
+        let idx = to_array(fr.offsets::<C, Bicubic>(px.hi, py.hi));
+        let (wx, wy) = (catmull_rom8(frac(px)), catmull_rom8(frac(py)));
+        let s = fr.stride_px;
+        // The operations and order of `Bicubic::sample_inside`: each tap row
+        // summed from zero over the taps, the rows summed from zero.
+        // SAFETY: reads at tap pixels inside the image (the caller's), writes
+        // as documented in `span`.
+        unsafe {
+            if C == 1 {
+                // Lanes are pixels: per tap row, the 4 taps of pixels l and
+                // l + 4 in one register, transposed into one register per tap.
+                let mut acc = _mm256_setzero_ps();
+                for (j, &wyj) in wy.iter().enumerate() {
+                    let row = |l: usize| {
+                        _mm256_loadu2_m128(
+                            fr.base.add(idx[l + 4] + j * s),
+                            fr.base.add(idx[l] + j * s),
+                        )
+                    };
+                    let (v0, v1, v2, v3) = (row(0), row(1), row(2), row(3));
+                    let t0 = _mm256_castps_pd(_mm256_unpacklo_ps(v0, v1));
+                    let t1 = _mm256_castps_pd(_mm256_unpackhi_ps(v0, v1));
+                    let t2 = _mm256_castps_pd(_mm256_unpacklo_ps(v2, v3));
+                    let t3 = _mm256_castps_pd(_mm256_unpackhi_ps(v2, v3));
+                    let taps = [
+                        _mm256_castpd_ps(_mm256_unpacklo_pd(t0, t2)),
+                        _mm256_castpd_ps(_mm256_unpackhi_pd(t0, t2)),
+                        _mm256_castpd_ps(_mm256_unpacklo_pd(t1, t3)),
+                        _mm256_castpd_ps(_mm256_unpackhi_pd(t1, t3)),
+                    ];
+                    let mut line = _mm256_setzero_ps();
+                    for (&w, &tap) in wx.iter().zip(&taps) {
+                        line = _mm256_add_ps(line, _mm256_mul_ps(w, tap));
+                    }
+                    acc = _mm256_add_ps(acc, _mm256_mul_ps(wyj, line));
+                }
+                _mm256_storeu_ps(o, acc);
+            } else {
+                for q in 0..4 {
+                    let (a0, a1) = (fr.base.add(idx[2 * q]), fr.base.add(idx[2 * q + 1]));
+                    let mut acc = _mm256_setzero_ps();
+                    for (j, &wyj) in wy.iter().enumerate() {
+                        let mut line = _mm256_setzero_ps();
+                        for (i, &wxi) in wx.iter().enumerate() {
+                            let k = j * s + i * C;
+                            let v = _mm256_loadu2_m128(a1.add(k), a0.add(k));
+                            line = _mm256_add_ps(line, _mm256_mul_ps(pair_lanes(wxi, q as i32), v));
+                        }
+                        acc = _mm256_add_ps(acc, _mm256_mul_ps(pair_lanes(wyj, q as i32), line));
+                    }
+                    store_pair::<C>(o.add(2 * q * C), acc, last && q == 3);
                 }
             }
         }
@@ -706,6 +1590,168 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// A deterministic pseudo-random stream (xorshift64*), for test inputs.
+    struct Rng(u64);
+
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+        }
+
+        /// Uniform in [0, 1).
+        fn unit(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+
+        fn below(&mut self, n: u32) -> u32 {
+            (self.next() % u64::from(n)) as u32
+        }
+    }
+
+    /// Every instruction set this CPU runs.
+    fn isas() -> Vec<Isa> {
+        let mut v = vec![Isa::Portable];
+        if Isa::best() != Isa::Portable {
+            v.push(Isa::best());
+        }
+        v
+    }
+
+    /// The plane computed one pixel at a time with the clamping kernels, at
+    /// the same fixed-point positions the tiled loop steps.
+    fn reference(img: &ImageF32, rot: &BackRotation, m: Resample) -> Vec<f32> {
+        let src = Src::new(img);
+        let ch = img.channels as usize;
+        let (w, h) = (rot.roi_px[2] as usize, rot.roi_px[3] as usize);
+        let mut out = vec![0.0; w * h * ch];
+        for v in 0..h {
+            let row = row_span(rot, rot.cos_sin(), v, w);
+            for u in 0..w {
+                let (x, y) = row.at(u);
+                let px = &mut out[(v * w + u) * ch..][..ch];
+                match m {
+                    Resample::Nearest => Nearest::sample::<0>(&src, x, y, px, ch),
+                    Resample::Bilinear => Bilinear::sample::<0>(&src, x, y, px, ch),
+                    Resample::Bicubic => Bicubic::sample::<0>(&src, x, y, px, ch),
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn chunked_paths_match_one_pixel_kernels_exactly() {
+        // Random sizes, angles, centres and ROIs, 1, 3 and 4 channels (2 for
+        // the generic path); full-frame ROIs put interior spans against
+        // every edge and the last pixel (the 3-channel over-read guard).
+        // Every path does the one-pixel kernel's operations in its order, so
+        // the results are equal, not merely close.
+        let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
+        for case in 0..48 {
+            let ch = [1u32, 3, 4, 2][case % 4];
+            let (w, h) = (9 + rng.below(60), 9 + rng.below(50));
+            let mut img = ImageF32::new(w, h, ch);
+            for s in img.data.iter_mut() {
+                *s = rng.unit() as f32;
+            }
+            let r = match case % 3 {
+                0 => rng.unit() * 360.0,
+                1 => rng.unit() * 4.0 - 2.0,
+                _ => 90.0 * rng.below(4) as f64 + rng.unit() - 0.5,
+            };
+            let roi = if case % 2 == 0 {
+                [0, 0, w, h]
+            } else {
+                let (x, y) = (rng.below(w / 2), rng.below(h / 2));
+                [x, y, 1 + rng.below(w - x), 1 + rng.below(h - y)]
+            };
+            let rot = BackRotation {
+                center_px: [
+                    w as f64 * (0.3 + 0.4 * rng.unit()),
+                    h as f64 * (0.3 + 0.4 * rng.unit()),
+                ],
+                rotary_deg: r,
+                roi_px: roi,
+            };
+            let roi_w = roi[2] as usize;
+            for m in METHODS {
+                let want = reference(&img, &rot, m);
+                for isa in isas() {
+                    let mut got = vec![f32::NAN; rot.plane_len(ch)];
+                    back_rotate_with(&img, &rot, m, &mut got, isa).unwrap();
+                    if let Some(i) = (0..want.len()).find(|&i| got[i] != want[i]) {
+                        let (px, k) = (i / ch as usize, i % ch as usize);
+                        panic!(
+                            "{isa:?} {m:?} case {case} ({w}x{h}x{ch}, R {r:.3}, roi {roi:?}) \
+                             pixel ({}, {}) channel {k}: expected {}, got {}",
+                            px % roi_w,
+                            px / roi_w,
+                            want[i],
+                            got[i]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn chunked_paths_handle_the_bottom_right_corner() {
+        // A slight turn about the centre keeps interior spans running into
+        // the last pixel of the frame, where 128-bit loads of 3-channel
+        // pixels would read one sample past the data.
+        for (w, h) in [(40u32, 30u32), (17, 9), (64, 64)] {
+            let mut img = ImageF32::new(w, h, 3);
+            for (i, s) in img.data.iter_mut().enumerate() {
+                *s = ((i * 7919) % 1009) as f32 / 1009.0;
+            }
+            for r in [0.3, -0.3, 0.01, 359.9] {
+                let rot = BackRotation {
+                    center_px: [w as f64 / 2.0, h as f64 / 2.0],
+                    rotary_deg: r,
+                    roi_px: [0, 0, w, h],
+                };
+                for m in METHODS {
+                    let want = reference(&img, &rot, m);
+                    for isa in isas() {
+                        let mut got = vec![f32::NAN; want.len()];
+                        back_rotate_with(&img, &rot, m, &mut got, isa).unwrap();
+                        let bad = (0..want.len()).find(|&i| got[i] != want[i]);
+                        assert!(
+                            bad.is_none(),
+                            "{isa:?} {m:?} {w}x{h} R {r}: sample {bad:?} differs"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn stepped_positions_stay_on_the_exact_ones() {
+        // Rows are stepped in 32.32 fixed point from u = 0: across a 16k-px
+        // row the drift from the f64 positions stays far below 1e-4 px.
+        let rot = BackRotation {
+            center_px: [8191.5, 8191.5],
+            rotary_deg: 37.3,
+            roi_px: [0, 0, 16384, 16384],
+        };
+        for v in [0usize, 8000, 16383] {
+            let row = row_span(&rot, rot.cos_sin(), v, 16384);
+            for u in [0usize, 1, 63, 1000, 8191, 16383] {
+                let (x, y) = row.at(u);
+                let [ex, ey] = rot.source_position(u as f64, v as f64);
+                let err = (x as f64 / FX_ONE - ex)
+                    .abs()
+                    .max((y as f64 / FX_ONE - ey).abs());
+                assert!(err < 1e-5, "pixel ({u}, {v}): position off by {err:e} px");
             }
         }
     }

@@ -26,7 +26,11 @@ fn errors(profile: &Profile, resample: Resample) -> (f64, f64) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p.abtf");
     let sim = SimRig::new(profile, "IDEAL", 5, vec![]).unwrap();
-    let opts = BuildOptions { sample_type: SampleType::F32, resample, ..BuildOptions::default() };
+    let opts = BuildOptions {
+        sample_type: SampleType::F32,
+        resample,
+        ..BuildOptions::default()
+    };
     build_abtf(&sim, &opts, &out).unwrap();
     let r = AbtfReader::open(&out).unwrap();
     let (w, h) = (r.header().width as usize, r.header().height as usize);
@@ -38,17 +42,23 @@ fn errors(profile: &Profile, resample: Resample) -> (f64, f64) {
             let ideal = sim.render_ideal_plane((led, rot));
             // The plane of this (LED, rotary): same θ and φ = wrap(α − R).
             let theta = profile.rig.led_theta_deg[led];
-            let phi = abtf_inspect::lighting::rig_phi_deg(profile.rig.arc_azimuth_deg, profile.rig.rotary_deg[rot]);
+            let phi = abtf_inspect::lighting::rig_phi_deg(
+                profile.rig.arc_azimuth_deg,
+                profile.rig.rotary_deg[rot],
+            );
             let k = table
                 .iter()
                 .position(|s| (s.theta_deg - theta).abs() < 1e-9 && (s.phi_deg - phi).abs() < 1e-9)
                 .unwrap_or_else(|| panic!("no plane for θ={theta}, φ={phi}"));
             let plane = r.plane_f32(k).unwrap();
-            let mean = ideal.data.iter().map(|&v| f64::from(v)).sum::<f64>() / ideal.data.len() as f64;
+            let mean =
+                ideal.data.iter().map(|&v| f64::from(v)).sum::<f64>() / ideal.data.len() as f64;
             for y in 2..h - 2 {
                 for x in 2..w - 2 {
                     let i = y * w + x;
-                    all.push((f64::from(plane[i]) - f64::from(ideal.data[i])).abs() / mean.max(1e-9));
+                    all.push(
+                        (f64::from(plane[i]) - f64::from(ideal.data[i])).abs() / mean.max(1e-9),
+                    );
                 }
             }
         }
@@ -74,8 +84,16 @@ fn build_matches_the_ideal_planes_within_the_resampling_error() {
         ("brushed-steel", Resample::Bicubic, 0.0022, 0.03),
     ] {
         let (mean, p99) = errors(&clean(material), resample);
-        println!("{material} {resample:?}: mean |err| {mean:.5}, p99 {p99:.5} (relative to the plane mean)");
-        assert!(mean <= mean_bound, "{material} {resample:?}: mean relative error {mean} > {mean_bound}");
-        assert!(p99 <= p99_bound, "{material} {resample:?}: 99th percentile {p99} > {p99_bound}");
+        println!(
+            "{material} {resample:?}: mean |err| {mean:.5}, p99 {p99:.5} (relative to the plane mean)"
+        );
+        assert!(
+            mean <= mean_bound,
+            "{material} {resample:?}: mean relative error {mean} > {mean_bound}"
+        );
+        assert!(
+            p99 <= p99_bound,
+            "{material} {resample:?}: 99th percentile {p99} > {p99_bound}"
+        );
     }
 }

@@ -16,12 +16,21 @@ fn run(args: &[&str]) -> Output {
 }
 
 fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 fn ok(args: &[&str]) -> String {
     let o = run(args);
-    assert!(o.status.success(), "abtf-inspect {args:?} failed ({:?}):\n{}", o.status, text(&o));
+    assert!(
+        o.status.success(),
+        "abtf-inspect {args:?} failed ({:?}):\n{}",
+        o.status,
+        text(&o)
+    );
     text(&o)
 }
 
@@ -29,9 +38,19 @@ fn ok(args: &[&str]) -> String {
 fn fails(args: &[&str], needle: &str) {
     let o = run(args);
     let t = text(&o);
-    assert_eq!(o.status.code(), Some(2), "abtf-inspect {args:?} should exit 2:\n{t}");
-    assert!(t.contains(needle), "abtf-inspect {args:?}: message should name {needle:?}, got:\n{t}");
-    assert!(!t.contains("panicked"), "abtf-inspect {args:?} panicked:\n{t}");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "abtf-inspect {args:?} should exit 2:\n{t}"
+    );
+    assert!(
+        t.contains(needle),
+        "abtf-inspect {args:?}: message should name {needle:?}, got:\n{t}"
+    );
+    assert!(
+        !t.contains("panicked"),
+        "abtf-inspect {args:?} panicked:\n{t}"
+    );
 }
 
 fn s(p: &Path) -> &str {
@@ -49,9 +68,21 @@ fn quick_scan_info_and_folder_round_trip() {
     let caps = dir.path().join("caps");
     let truth = dir.path().join("truth.png");
     let out = ok(&[
-        "scan", "--profile", "quick", "--part", "Q-1", "--seed", "3", "--defect",
-        "scratch:x=60,y=50,length=40,angle=30,width=1.5", "--keep-captures", s(&caps), "--truth",
-        s(&truth), "--out", s(&direct),
+        "scan",
+        "--profile",
+        "quick",
+        "--part",
+        "Q-1",
+        "--seed",
+        "3",
+        "--defect",
+        "scratch:x=60,y=50,length=40,angle=30,width=1.5",
+        "--keep-captures",
+        s(&caps),
+        "--truth",
+        s(&truth),
+        "--out",
+        s(&direct),
     ]);
     assert!(out.contains("80 situations (10 θ × 8 φ grid)"), "{out}");
     let info = ok(&["info", s(&direct)]);
@@ -61,12 +92,22 @@ fn quick_scan_info_and_folder_round_trip() {
     assert!(caps.join("capture.csv").is_file() && caps.join("capture.toml").is_file());
     let mask = image::open(&truth).unwrap().to_luma8();
     assert_eq!(mask.dimensions(), (128, 128));
-    assert!(mask.pixels().any(|p| p.0[0] == 255), "truth mask has no defect pixel");
+    assert!(
+        mask.pixels().any(|p| p.0[0] == 255),
+        "truth mask has no defect pixel"
+    );
 
     // The direct path and the capture-folder path build the same ABTF: the
     // folder holds the very frames the scan built from, quantized to 16 bits.
     let rebuilt = dir.path().join("q1b.abtf");
-    ok(&["build", s(&caps), "--profile", "quick", "--out", s(&rebuilt)]);
+    ok(&[
+        "build",
+        s(&caps),
+        "--profile",
+        "quick",
+        "--out",
+        s(&rebuilt),
+    ]);
     let a = AbtfReader::open(&direct).unwrap();
     let b = AbtfReader::open(&rebuilt).unwrap();
     assert_eq!(a.header().situations, b.header().situations);
@@ -81,14 +122,28 @@ fn quick_scan_info_and_folder_round_trip() {
             }
         }
     }
-    assert!(worst.0 <= bound, "direct vs folder: plane {} sample {} differs by {} > {bound}", worst.1, worst.2, worst.0);
+    assert!(
+        worst.0 <= bound,
+        "direct vs folder: plane {} sample {} differs by {} > {bound}",
+        worst.1,
+        worst.2,
+        worst.0
+    );
 }
 
 #[test]
 fn default_scan_reports_480_situations_in_a_20_by_24_grid() {
     let dir = tempfile::tempdir().unwrap();
     let p1 = dir.path().join("p1.abtf");
-    ok(&["scan", "--profile", "profiles/default.toml", "--part", "P1", "--out", s(&p1)]);
+    ok(&[
+        "scan",
+        "--profile",
+        "profiles/default.toml",
+        "--part",
+        "P1",
+        "--out",
+        s(&p1),
+    ]);
     let info = ok(&["info", s(&p1)]);
     assert!(info.contains("480: 20 θ × 24 φ grid"), "{info}");
     assert!(info.contains("480/480 planes OK"), "{info}");
@@ -99,7 +154,10 @@ fn builds_the_real_cat_photographs() {
     let dir = tempfile::tempdir().unwrap();
     let cat = dir.path().join("cat.abtf");
     let out = ok(&["build", "samples/psm-cat", "--out", s(&cat)]);
-    assert!(out.contains("12 situations (scattered), 512×340×3"), "{out}");
+    assert!(
+        out.contains("12 situations (scattered), 512×340×3"),
+        "{out}"
+    );
     let info = ok(&["info", s(&cat)]);
     assert!(info.contains("12/12 planes OK"), "{info}");
 }
@@ -118,25 +176,87 @@ fn demo_runs_end_to_end_on_the_quick_profile() {
 fn bad_input_exits_2_naming_the_culprit() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.abtf");
-    fails(&["scan", "--profile", "no-such-profile", "--part", "X", "--out", s(&out)], "no-such-profile");
-    fails(&["scan", "--profile", "quick", "--part", "X", "--defect", "crack:x=1", "--out", s(&out)], "crack");
-    fails(&["scan", "--profile", "quick", "--part", "X", "--rig", "laser", "--out", s(&out)], "laser");
+    fails(
+        &[
+            "scan",
+            "--profile",
+            "no-such-profile",
+            "--part",
+            "X",
+            "--out",
+            s(&out),
+        ],
+        "no-such-profile",
+    );
+    fails(
+        &[
+            "scan",
+            "--profile",
+            "quick",
+            "--part",
+            "X",
+            "--defect",
+            "crack:x=1",
+            "--out",
+            s(&out),
+        ],
+        "crack",
+    );
+    fails(
+        &[
+            "scan",
+            "--profile",
+            "quick",
+            "--part",
+            "X",
+            "--rig",
+            "laser",
+            "--out",
+            s(&out),
+        ],
+        "laser",
+    );
     fails(&["build", "no/such/dir", "--out", s(&out)], "no/such/dir");
     fails(&["info", "Cargo.toml"], "Cargo.toml");
 
     let bad = dir.path().join("bad.toml");
-    let text = std::fs::read_to_string("profiles/quick.toml").unwrap().replace("mm_per_px = 0.1", "mm_per_px = -1");
+    let text = std::fs::read_to_string("profiles/quick.toml")
+        .unwrap()
+        .replace("mm_per_px = 0.1", "mm_per_px = -1");
     std::fs::write(&bad, text).unwrap();
-    fails(&["scan", "--profile", s(&bad), "--part", "X", "--out", s(&out)], "rig.mm_per_px");
+    fails(
+        &[
+            "scan",
+            "--profile",
+            s(&bad),
+            "--part",
+            "X",
+            "--out",
+            s(&out),
+        ],
+        "rig.mm_per_px",
+    );
 
     // A truncated ABTF is an error, never a panic.
     let good = dir.path().join("g.abtf");
-    ok(&["scan", "--profile", "quick", "--part", "G", "--out", s(&good)]);
+    ok(&[
+        "scan",
+        "--profile",
+        "quick",
+        "--part",
+        "G",
+        "--out",
+        s(&good),
+    ]);
     let bytes = std::fs::read(&good).unwrap();
     let cut = dir.path().join("cut.abtf");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     fails(&["info", s(&cut)], "truncated");
-    assert!(!out.exists(), "a failed scan must not leave {}", out.display());
+    assert!(
+        !out.exists(),
+        "a failed scan must not leave {}",
+        out.display()
+    );
 }
 
 /// The contract checker: the shared one beside the checkout when present,
@@ -144,7 +264,11 @@ fn bad_input_exits_2_naming_the_culprit() {
 fn check_results(dir: &Path, exit_code: i32) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let shared = root.join("../shared/tools/check-results");
-    let tool = if shared.is_file() { shared } else { root.join("tests/tools/check-results") };
+    let tool = if shared.is_file() {
+        shared
+    } else {
+        root.join("tests/tools/check-results")
+    };
     let o = Command::new("python3")
         .arg(&tool)
         .arg(dir)
@@ -152,7 +276,12 @@ fn check_results(dir: &Path, exit_code: i32) {
         .arg(exit_code.to_string())
         .output()
         .expect("python3 runs check-results");
-    assert!(o.status.success(), "check-results {}:\n{}", dir.display(), text(&o));
+    assert!(
+        o.status.success(),
+        "check-results {}:\n{}",
+        dir.display(),
+        text(&o)
+    );
 }
 
 #[test]
@@ -161,34 +290,130 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
     let p = |n: &str| dir.path().join(n);
     for seed in ["1", "2", "3"] {
         let out = p(&format!("good{seed}.abtf"));
-        ok(&["scan", "--profile", "quick", "--part", &format!("G{seed}"), "--seed", seed, "--out", s(&out)]);
+        ok(&[
+            "scan",
+            "--profile",
+            "quick",
+            "--part",
+            &format!("G{seed}"),
+            "--seed",
+            seed,
+            "--out",
+            s(&out),
+        ]);
     }
     let golden = p("golden");
-    let g = ok(&["golden", "--out", s(&golden), s(&p("good1.abtf")), s(&p("good2.abtf"))]);
+    let g = ok(&[
+        "golden",
+        "--out",
+        s(&golden),
+        s(&p("good1.abtf")),
+        s(&p("good2.abtf")),
+    ]);
     assert!(g.contains("2 parts"), "{g}");
-    let g = ok(&["golden", "--out", s(&golden), "--extend", s(&p("good3.abtf"))]);
+    let g = ok(&[
+        "golden",
+        "--out",
+        s(&golden),
+        "--extend",
+        s(&p("good3.abtf")),
+    ]);
     assert!(g.contains("3 parts (1 added)"), "{g}");
-    fails(&["golden", "--out", s(&golden), s(&p("good1.abtf"))], "already exists");
+    fails(
+        &["golden", "--out", s(&golden), s(&p("good1.abtf"))],
+        "already exists",
+    );
 
     // A damaged part fails with exit 1, a new good part passes with exit 0.
     let bad = p("bad.abtf");
-    ok(&["scan", "--profile", "quick", "--part", "B1", "--seed", "11", "--defect", "dent:x=64,y=64,radius=8", "--out", s(&bad)]);
-    let o = run(&["compare", "--golden", s(&golden), "--sample", s(&bad), "--out", s(&p("cmp-bad"))]);
-    assert_eq!(o.status.code(), Some(1), "damaged part should fail:\n{}", text(&o));
+    ok(&[
+        "scan",
+        "--profile",
+        "quick",
+        "--part",
+        "B1",
+        "--seed",
+        "11",
+        "--defect",
+        "dent:x=64,y=64,radius=8",
+        "--out",
+        s(&bad),
+    ]);
+    let o = run(&[
+        "compare",
+        "--golden",
+        s(&golden),
+        "--sample",
+        s(&bad),
+        "--out",
+        s(&p("cmp-bad")),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "damaged part should fail:\n{}",
+        text(&o)
+    );
     assert!(text(&o).contains("FAIL"), "{}", text(&o));
     check_results(&p("cmp-bad"), 1);
 
     let fine = p("fine.abtf");
-    ok(&["scan", "--profile", "quick", "--part", "F1", "--seed", "12", "--out", s(&fine)]);
-    let o = run(&["compare", "--golden", s(&golden), "--sample", s(&fine), "--out", s(&p("cmp-fine"))]);
-    assert_eq!(o.status.code(), Some(0), "good part should pass:\n{}", text(&o));
+    ok(&[
+        "scan",
+        "--profile",
+        "quick",
+        "--part",
+        "F1",
+        "--seed",
+        "12",
+        "--out",
+        s(&fine),
+    ]);
+    let o = run(&[
+        "compare",
+        "--golden",
+        s(&golden),
+        "--sample",
+        s(&fine),
+        "--out",
+        s(&p("cmp-fine")),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "good part should pass:\n{}",
+        text(&o)
+    );
     check_results(&p("cmp-fine"), 0);
 
     // A part of another product does not register: exit 2, no verdict.
     let other = p("other.toml");
-    let t = std::fs::read_to_string("profiles/quick.toml").unwrap().replace("coated-plastic", "woven-textile");
+    let t = std::fs::read_to_string("profiles/quick.toml")
+        .unwrap()
+        .replace("coated-plastic", "woven-textile");
     std::fs::write(&other, t).unwrap();
     let wrong = p("wrong.abtf");
-    ok(&["scan", "--profile", s(&other), "--part", "W1", "--out", s(&wrong)]);
-    fails(&["compare", "--golden", s(&golden), "--sample", s(&wrong), "--profile", "quick", "--out", s(&p("cmp-wrong"))], "register");
+    ok(&[
+        "scan",
+        "--profile",
+        s(&other),
+        "--part",
+        "W1",
+        "--out",
+        s(&wrong),
+    ]);
+    fails(
+        &[
+            "compare",
+            "--golden",
+            s(&golden),
+            "--sample",
+            s(&wrong),
+            "--profile",
+            "quick",
+            "--out",
+            s(&p("cmp-wrong")),
+        ],
+        "register",
+    );
 }

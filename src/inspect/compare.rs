@@ -81,17 +81,7 @@ impl CompareOptions {
     /// golden reference and sample are each placed within it), with a margin,
     /// and never less than the registration defaults.
     pub fn from_profile(profile: &Profile) -> Self {
-        let d = RegisterOptions::default();
-        let register = RegisterOptions {
-            max_shift_px: d
-                .max_shift_px
-                .max(2.0 * profile.sim.placement_shift_px + 4.0),
-            max_rotation_deg: d
-                .max_rotation_deg
-                .max(2.0 * profile.sim.placement_rotation_deg + 1.0)
-                .min(45.0),
-            ..d
-        };
+        let register = RegisterOptions::for_profile(profile);
         Self {
             register,
             ..Self::default()
