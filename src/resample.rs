@@ -17,13 +17,22 @@
 //! conversions). The output is produced in 64 × 64 tiles so a tile's source
 //! footprint stays in cache, and in each row segment the run of positions
 //! whose taps all lie inside the frame (an interval, p being affine) skips
-//! the edge clamping. That interior run is where the time goes; it is done
-//! 8 output pixels at a time, by AVX2 where the CPU has it (gathers for one
-//! channel, one 128-bit load per tap and pixel for 3 and 4) and otherwise by
-//! a portable loop over the same chunks. Both compute every sample with the
-//! same operations in the same order as the one-pixel kernels, so the result
-//! does not depend on the CPU. Samples that fall outside the frame take the
-//! nearest edge pixel (clamp to edge).
+//! the edge clamping. That interior run is where the time goes. With AVX2
+//! (detected at run time) it is done 8 output pixels at a time: gathers for
+//! one channel, one 128-bit load per tap and pixel for 3 and 4, and for 3 and
+//! 4 channels a prefetch of the taps a few rows ahead, because the diagonal
+//! walk through a large frame defeats the hardware prefetchers. Without
+//! AVX2, one-channel bilinear goes in chunks the compiler vectorises and the
+//! rest pixel by pixel. Every path computes each sample with the operations,
+//! in the order, of the one-pixel kernels (no fused multiply-add), so the
+//! plane does not depend on the CPU. Samples that fall outside the frame take
+//! the nearest edge pixel (clamp to edge).
+//!
+//! Cost (issue 2, `benches/build.rs`, one core): the taps themselves bound
+//! it. One-channel bilinear needs 4 scattered loads per pixel against a
+//! copy's one streamed load; its 4 gathers per 8 pixels alone cost about 4×
+//! a copy of the same pixels on the benchmark machine, so bilinear stays near
+//! 10× `crop_copy` for one channel at 256² (3–3.5× for 3 channels at 704²).
 //!
 //! Exactness: for R a multiple of 90° the rotation uses exact 0/±1 entries, so
 //! a rotation centre on the pixel lattice or on half-pixels maps pixel centres
@@ -202,7 +211,7 @@ fn check_len(expected: usize, got: usize) -> Result<(), ResampleError> {
 }
 
 /// Which instructions run the interior spans. `Avx2` is only ever built by
-/// [`Isa::best`] (or a test) after the CPU was found to have AVX2 and FMA.
+/// [`Isa::best`] (or a test) after the CPU was found to have AVX2.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Isa {
     Portable,
@@ -215,8 +224,7 @@ impl Isa {
     /// answer, so this is a load and a test after the first call.
     fn best() -> Self {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if std::arch::is_x86_feature_detected!("avx2") {
             return Isa::Avx2;
         }
         Isa::Portable
@@ -617,6 +625,10 @@ impl Src<'_> {
 }
 
 /// The interior loops chosen for one call, with what they precompute.
+#[allow(
+    clippy::large_enum_variant,
+    reason = "one per call, on the stack; boxing would allocate per plane"
+)]
 #[derive(Clone, Copy)]
 enum Accel {
     Portable,
@@ -628,7 +640,7 @@ impl Accel {
     fn new(isa: Isa, sx: Fx, sy: Fx) -> Self {
         match isa {
             Isa::Portable => Accel::Portable,
-            // SAFETY: `Isa::Avx2` exists only where AVX2 and FMA were detected.
+            // SAFETY: `Isa::Avx2` exists only where AVX2 was detected.
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Accel::Avx2(unsafe { avx2::Steps::new(sx, sy) }),
         }
@@ -649,7 +661,7 @@ fn interior<const C: usize, K: Kernel>(
     let done = if matches!(C, 1 | 3 | 4) {
         match accel {
             Accel::Portable => portable::span::<C, K>(img, sp, out),
-            // SAFETY: `Accel::Avx2` is only built for a CPU with AVX2 and FMA.
+            // SAFETY: `Accel::Avx2` is only built for a CPU with AVX2.
             #[cfg(target_arch = "x86_64")]
             Accel::Avx2(steps) => unsafe { avx2::span::<C, K>(img, sp, out, steps) },
         }
@@ -662,124 +674,12 @@ fn interior<const C: usize, K: Kernel>(
     }
 }
 
-/// Where row v of the plane starts (u = 0, fixed point) and which of its
-/// pixels have all taps inside the image.
-#[derive(Debug, Clone, Copy, Default)]
-struct RowStart {
-    x: Fx,
-    y: Fx,
+/// The positions of one row of the plane and which of its pixels have all
+/// taps inside the image.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    span: Span,
     inside: (usize, usize),
-}
-
-/// The source lines a tile will read, fetched towards the cache a slice at a
-/// time while the tile before it is produced. Why: a tile's source footprint
-/// is a rotated square, walked diagonally, which the hardware prefetchers do
-/// not follow; on a frame larger than the cache every new line is then a
-/// miss waited for one at a time, and that, not arithmetic, bounds large
-/// multi-channel frames. Only x86-64 prefetches; elsewhere this does nothing.
-struct Prefetch {
-    /// The tile's source parallelogram as 4 edges: start, direction, 1/dy.
-    edges: [([f64; 2], [f64; 2], f64); 4],
-    /// Source rows the taps can touch, inclusive, clamped to the image.
-    rows: (i64, i64),
-    /// Tap extent of the kernel (see [`Kernel::TAP_LO`]).
-    taps: (i64, i64),
-}
-
-impl Prefetch {
-    /// The footprint of plane pixels [u0, u1] × [v0, v1] (inclusive).
-    fn new<K: Kernel>(
-        img: &Src<'_>,
-        rot: &BackRotation,
-        cs: (f64, f64),
-        [u0, u1]: [usize; 2],
-        [v0, v1]: [usize; 2],
-    ) -> Self {
-        let p = |u: usize, v: usize| rot.position_with(cs.0, cs.1, u as f64, v as f64);
-        let corners = [p(u0, v0), p(u1, v0), p(u1, v1), p(u0, v1)];
-        let edges = std::array::from_fn(|k| {
-            let (a, b) = (corners[k], corners[(k + 1) % 4]);
-            let d = [b[0] - a[0], b[1] - a[1]];
-            (a, d, if d[1] == 0.0 { 0.0 } else { 1.0 / d[1] })
-        });
-        let ys = corners.map(|c| c[1]);
-        let ylo = ys.iter().copied().fold(f64::INFINITY, f64::min);
-        let yhi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        // Rounding (nearest) reaches half a pixel further than the floor.
-        let r0 = (ylo.floor() as i64 + K::TAP_LO - 1).max(0);
-        let r1 = (yhi.floor() as i64 + K::TAP_HI + 1).min(img.ymax);
-        Prefetch {
-            edges,
-            rows: (r0, r1),
-            taps: (K::TAP_LO, K::TAP_HI),
-        }
-    }
-
-    /// The x extent of the parallelogram within the slab y0 ≤ y ≤ y1.
-    fn slab(&self, y0: f64, y1: f64) -> Option<(f64, f64)> {
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for &(a, d, inv) in &self.edges {
-            let (t0, t1) = if inv == 0.0 {
-                if a[1] < y0 || a[1] > y1 {
-                    continue;
-                }
-                (0.0, 1.0)
-            } else {
-                let (p, q) = ((y0 - a[1]) * inv, (y1 - a[1]) * inv);
-                (p.min(q).max(0.0), p.max(q).min(1.0))
-            };
-            if t0 <= t1 {
-                for t in [t0, t1] {
-                    let x = a[0] + t * d[0];
-                    lo = lo.min(x);
-                    hi = hi.max(x);
-                }
-            }
-        }
-        (lo <= hi).then_some((lo, hi))
-    }
-
-    /// Fetch slice `k` of `parts` of the footprint's rows.
-    fn part(&self, img: &Src<'_>, k: usize, parts: usize) {
-        let (r0, r1) = self.rows;
-        if r1 < r0 || parts == 0 {
-            return;
-        }
-        let n = (r1 - r0 + 1) as usize;
-        let (a, b) = (n * k / parts, n * (k + 1) / parts);
-        let (tlo, thi) = self.taps;
-        for r in r0 + a as i64..r0 + b as i64 {
-            // Positions whose taps reach row r have origins in
-            // [r − TAP_HI, r − TAP_LO]; one more pixel for rounding.
-            let Some((x0, x1)) = self.slab((r - thi - 1) as f64, (r - tlo + 1) as f64) else {
-                continue;
-            };
-            let c0 = (x0.floor() as i64 + tlo - 1).clamp(0, img.xmax) as usize;
-            let c1 = (x1.floor() as i64 + thi + 1).clamp(0, img.xmax) as usize;
-            let row = r as usize * img.stride;
-            prefetch_range(img.data, row + c0 * img.ch, row + (c1 + 1) * img.ch);
-        }
-    }
-}
-
-/// Prefetch the cache lines of `data[start..end]` (clamped) into L2.
-#[inline]
-fn prefetch_range(data: &[f32], start: usize, end: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
-        const LINE: usize = 64 / std::mem::size_of::<f32>();
-        let end = end.min(data.len());
-        let mut i = start - start % LINE;
-        while i < end {
-            // A prefetch is only a hint: it never faults and changes no
-            // memory; the index is inside `data`, so is the pointer.
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(data.as_ptr().add(i).cast()) };
-            i += LINE;
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (data, start, end);
 }
 
 /// The positions of row v of the plane, as the kernels step them.
@@ -805,8 +705,7 @@ fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut
     let img = Src::new(src);
     let ch = if C == 0 { img.ch } else { C };
     let (cos, sin) = rot.cos_sin();
-    let (sx, sy) = (to_fx(cos), to_fx(-sin));
-    let accel = Accel::new(isa, sx, sy);
+    let accel = Accel::new(isa, to_fx(cos), to_fx(-sin));
     let (width, height) = (rot.roi_px[2] as usize, rot.roi_px[3] as usize);
     let (xlo, xhi) = (
         K::LO + INSIDE_MARGIN,
@@ -816,7 +715,11 @@ fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut
         K::LO + INSIDE_MARGIN,
         img.ymax as f64 - K::HI - INSIDE_MARGIN,
     );
-    let mut band = [RowStart::default(); TILE];
+    let empty = Row {
+        span: row_span(rot, (cos, sin), 0, width),
+        inside: (0, 0),
+    };
+    let mut band = [empty; TILE];
     for v0 in (0..height).step_by(TILE) {
         let v1 = (v0 + TILE).min(height);
         for (r, v) in band.iter_mut().zip(v0..v1) {
@@ -824,36 +727,15 @@ fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut
             let (xa, xb) = affine_range(x0, cos, xlo, xhi, width);
             let (ya, yb) = affine_range(y0, -sin, ylo, yhi, width);
             let a = xa.max(ya);
-            let row = row_span(rot, (cos, sin), v, width);
-            *r = RowStart {
-                x: row.x,
-                y: row.y,
+            *r = Row {
+                span: row_span(rot, (cos, sin), v, width),
                 inside: (a, xb.min(yb).max(a)),
             };
         }
         for u0 in (0..width).step_by(TILE) {
             let n = TILE.min(width - u0);
-            // The next tile: to the right, or the first of the next band.
-            let next = if u0 + TILE < width {
-                Some(([u0 + TILE, (u0 + 2 * TILE).min(width) - 1], [v0, v1 - 1]))
-            } else if v1 < height {
-                Some(([0, TILE.min(width) - 1], [v1, (v1 + TILE).min(height) - 1]))
-            } else {
-                None
-            };
-            let ahead = next.map(|(us, vs)| Prefetch::new::<K>(&img, rot, (cos, sin), us, vs));
-            for (k, (r, v)) in band.iter().zip(v0..v1).enumerate() {
-                if let Some(p) = &ahead {
-                    p.part(&img, k, v1 - v0);
-                }
-                let sp = Span {
-                    x: r.x,
-                    y: r.y,
-                    sx,
-                    sy,
-                    n: width,
-                }
-                .sub(u0, u0 + n);
+            for (r, v) in band.iter().zip(v0..v1) {
+                let sp = r.span.sub(u0, u0 + n);
                 let a = r.inside.0.clamp(u0, u0 + n) - u0;
                 let b = r.inside.1.clamp(u0, u0 + n) - u0;
                 let start = (v * width + u0) * ch;
@@ -874,12 +756,15 @@ fn rows<const C: usize, K: Kernel>(src: &ImageF32, rot: &BackRotation, out: &mut
     }
 }
 
-/// The interior spans without target-specific instructions: chunks of 8
-/// pixels, first their offsets and fractions, then the taps, then the
-/// arithmetic, each a loop over the 8 lanes the compiler can vectorise.
-/// Only bilinear has one; the other kernels keep their one-pixel loop.
+/// The interior spans without target-specific instructions. One-channel
+/// bilinear goes in chunks of 8 pixels: first their offsets and fractions,
+/// then the taps, then the arithmetic, each a loop over the 8 lanes that the
+/// compiler can vectorise (about 10% faster than the one-pixel loop). For 3
+/// and 4 channels the one-pixel kernel's loop over the channels already
+/// vectorises, and the chunked form measured slower; nearest and bicubic
+/// keep their one-pixel loop too.
 mod portable {
-    use super::{Bilinear, Fx, Kernel, Resample, Span, Src, split, taps_range};
+    use super::{Bilinear, Kernel, Resample, Span, Src, split, taps_range};
 
     /// Lanes per chunk.
     const L: usize = 8;
@@ -892,53 +777,51 @@ mod portable {
         out: &mut [f32],
     ) -> usize {
         match K::METHOD {
-            Resample::Bilinear => bilinear::<C>(img, sp, out),
-            Resample::Nearest | Resample::Bicubic => 0,
+            Resample::Bilinear if C == 1 => bilinear_mono(img, sp, out),
+            _ => 0,
         }
     }
 
     #[inline(always)]
-    fn bilinear<const C: usize>(img: &Src<'_>, sp: Span, out: &mut [f32]) -> usize {
+    fn bilinear_mono(img: &Src<'_>, sp: Span, out: &mut [f32]) -> usize {
         let m = sp.n / L * L;
         // Every tap of the chunks inside the image, checked exactly on the
         // fixed-point positions themselves (not only by the float interior
         // range): this is what makes the unchecked reads below sound.
-        if m == 0 || !img.holds(taps_range::<Bilinear>(&sp, 0, m)) || out.len() < m * C {
+        if m == 0 || img.ch != 1 || !img.holds(taps_range::<Bilinear>(&sp, 0, m)) {
             return 0;
         }
         let (d, s) = (img.data, img.stride);
-        for (j, dst) in out[..m * C].chunks_exact_mut(L * C).enumerate() {
+        for (j, dst) in out.chunks_exact_mut(L).take(m / L).enumerate() {
             let mut off = [0usize; L];
             let mut tx = [0f32; L];
             let mut ty = [0f32; L];
             for l in 0..L {
-                let (x, y): (Fx, Fx) = sp.at(j * L + l);
+                let (x, y) = sp.at(j * L + l);
                 let (ix, fx) = split(x);
                 let (iy, fy) = split(y);
-                off[l] = iy as usize * s + ix as usize * C;
+                off[l] = iy as usize * s + ix as usize;
                 tx[l] = fx;
                 ty[l] = fy;
             }
-            for k in 0..C {
-                let mut p = [[0f32; L]; 4];
-                for l in 0..L {
-                    let o = off[l] + k;
-                    // SAFETY: the taps (ix..=ix + 1, iy..=iy + 1) of every
-                    // position of the chunk lie inside the image (checked
-                    // above), so o + s + C ≤ (ymax·width + xmax)·C + k < len.
-                    unsafe {
-                        p[0][l] = *d.get_unchecked(o);
-                        p[1][l] = *d.get_unchecked(o + C);
-                        p[2][l] = *d.get_unchecked(o + s);
-                        p[3][l] = *d.get_unchecked(o + s + C);
-                    }
+            let mut p = [[0f32; L]; 4];
+            for l in 0..L {
+                let o = off[l];
+                // SAFETY: the taps (ix..=ix + 1, iy..=iy + 1) of every
+                // position of the chunk lie inside the image (checked above),
+                // so o + s + 1 ≤ ymax·s + xmax < len.
+                unsafe {
+                    p[0][l] = *d.get_unchecked(o);
+                    p[1][l] = *d.get_unchecked(o + 1);
+                    p[2][l] = *d.get_unchecked(o + s);
+                    p[3][l] = *d.get_unchecked(o + s + 1);
                 }
-                for l in 0..L {
-                    // The operations and order of `Bilinear::sample_inside`.
-                    let t = p[0][l] + tx[l] * (p[1][l] - p[0][l]);
-                    let b = p[2][l] + tx[l] * (p[3][l] - p[2][l]);
-                    dst[l * C + k] = t + ty[l] * (b - t);
-                }
+            }
+            for (l, v) in dst.iter_mut().enumerate() {
+                // The operations and order of `Bilinear::sample_inside`.
+                let t = p[0][l] + tx[l] * (p[1][l] - p[0][l]);
+                let b = p[2][l] + tx[l] * (p[3][l] - p[2][l]);
+                *v = t + ty[l] * (b - t);
             }
         }
         m
@@ -974,21 +857,29 @@ mod avx2 {
     pub(super) struct Steps {
         x: Axis,
         y: Axis,
+        /// Frame displacement (columns, rows) of AHEAD plane rows, rounded:
+        /// a plane row is one step along (sin R, cos R) = (−sy, sx).
+        ahead: (isize, isize),
     }
 
     impl Steps {
         /// # Safety
-        /// The CPU has AVX2 and FMA.
-        #[target_feature(enable = "avx2,fma")]
+        /// The CPU has AVX2.
+        #[target_feature(enable = "avx2")]
         pub(super) unsafe fn new(sx: Fx, sy: Fx) -> Self {
+            let d = AHEAD as f64 / super::FX_ONE;
             Steps {
                 x: axis(sx),
                 y: axis(sy),
+                ahead: (
+                    (-(sy as f64) * d).round() as isize,
+                    (sx as f64 * d).round() as isize,
+                ),
             }
         }
     }
 
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn axis(step: Fx) -> Axis {
         let ramp: [Fx; 8] = std::array::from_fn(|l| (l as Fx).wrapping_mul(step));
         let lo = ramp.map(|r| r as u32 as i32);
@@ -1003,7 +894,7 @@ mod avx2 {
     }
 
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn load8(a: &[i32; 8]) -> __m256i {
         // SAFETY: reads the 32 bytes of `a`.
         unsafe { _mm256_loadu_si256(a.as_ptr().cast()) }
@@ -1022,7 +913,7 @@ mod avx2 {
     /// (unsigned), i.e. iff min(sum, b_lo) ≠ b_lo; that compare is −1 where
     /// nothing carried, which takes the + 1 back.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn add_fx(a_lo: __m256i, a_hi: __m256i, b_lo: __m256i, b_hi1: __m256i) -> Lanes {
         let lo = _mm256_add_epi32(a_lo, b_lo);
         let no_carry = _mm256_cmpeq_epi32(_mm256_min_epu32(lo, b_lo), b_lo);
@@ -1032,7 +923,7 @@ mod avx2 {
 
     /// The positions start + l·step, l = 0..8.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn lanes(start: Fx, a: &Axis) -> Lanes {
         let lo = _mm256_set1_epi32(start as u32 as i32);
         let hi = _mm256_set1_epi32((start >> 32) as i32);
@@ -1041,14 +932,14 @@ mod avx2 {
 
     /// The same lanes 8 pixels further on.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn advance(p: Lanes, a: &Axis) -> Lanes {
         add_fx(p.lo, p.hi, a.adv_lo, a.adv_hi1)
     }
 
     /// The fraction of `split`: the top 24 bits of the low word.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn frac(p: Lanes) -> __m256 {
         let top = _mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(p.lo));
         _mm256_mul_ps(top, _mm256_set1_ps(1.0 / (1u32 << 24) as f32))
@@ -1057,14 +948,14 @@ mod avx2 {
     /// The origin of `Nearest` ((p + ½) >> 32): the high word, plus one
     /// where the low word is at least ½ (its sign bit).
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn round(p: Lanes) -> __m256i {
         _mm256_sub_epi32(p.hi, _mm256_srai_epi32::<31>(p.lo))
     }
 
     /// `catmull_rom` on 8 lanes, the same operations in the same order.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn catmull_rom8(t: __m256) -> [__m256; 4] {
         let c = _mm256_set1_ps;
         let (t2, h) = (_mm256_mul_ps(t, t), c(0.5));
@@ -1105,13 +996,15 @@ mod avx2 {
         /// Three channels read one sample past each tap pixel (128-bit
         /// loads); that can leave the image only at its very last pixel.
         risky: bool,
+        /// Offset, in samples, of the same tap AHEAD plane rows further on.
+        ahead: isize,
     }
 
     impl Frame {
         /// Offsets from `base` of the first tap (origin + TAP_LO in both
         /// axes) of each lane.
         #[inline]
-        #[target_feature(enable = "avx2,fma")]
+        #[target_feature(enable = "avx2")]
         fn offsets<const C: usize, K: Kernel>(&self, col: __m256i, row: __m256i) -> __m256i {
             let rel = _mm256_sub_epi32(row, self.origin_row0);
             let r = _mm256_mullo_epi32(rel, self.stride);
@@ -1130,6 +1023,23 @@ mod avx2 {
         }
     }
 
+    /// Plane rows between a chunk and the one whose taps it prefetches.
+    const AHEAD: usize = 4;
+
+    /// Ask for the cache lines of the first taps of the pixels AHEAD plane
+    /// rows further on: the walk through the frame is diagonal, which the
+    /// hardware prefetchers do not follow, and on frames larger than the
+    /// cache waiting for each new line in turn dominates multi-channel
+    /// planes. A hint only: it never faults and may point anywhere.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn prefetch_ahead(fr: &Frame, idx: &[usize; 8]) {
+        for &i in idx {
+            let p = fr.base.wrapping_add(i).wrapping_offset(fr.ahead);
+            _mm_prefetch::<_MM_HINT_T0>(p.cast());
+        }
+    }
+
     /// Whether 128-bit loads at the tap pixels of `range` read past the end
     /// of a 3-channel image (the sample after the last tap pixel).
     fn overreads(img: &Src<'_>, (cols, rows): ([i64; 2], [i64; 2])) -> bool {
@@ -1139,8 +1049,8 @@ mod avx2 {
     /// The frame of `sp`, or None where a tap would leave the image (never,
     /// for spans from `rows`) or the offsets would not fit an i32.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn frame<const C: usize, K: Kernel>(img: &Src<'_>, sp: &Span) -> Option<Frame> {
+    #[target_feature(enable = "avx2")]
+    fn frame<const C: usize, K: Kernel>(img: &Src<'_>, sp: &Span, st: &Steps) -> Option<Frame> {
         let range = taps_range::<K>(sp, 0, sp.n);
         if !img.holds(range) {
             return None;
@@ -1157,6 +1067,7 @@ mod avx2 {
             stride: _mm256_set1_epi32(img.stride as i32),
             stride_px: img.stride,
             risky: C == 3 && overreads(img, range),
+            ahead: st.ahead.1 * img.stride as isize + st.ahead.0 * C as isize,
         })
     }
 
@@ -1168,8 +1079,8 @@ mod avx2 {
     /// is not a multiple of 8 (it writes the same values again).
     ///
     /// # Safety
-    /// The CPU has AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
+    /// The CPU has AVX2.
+    #[target_feature(enable = "avx2")]
     pub(super) unsafe fn span<const C: usize, K: Kernel>(
         img: &Src<'_>,
         sp: Span,
@@ -1179,7 +1090,7 @@ mod avx2 {
         if !matches!(C, 1 | 3 | 4) || sp.n < 8 || out.len() < sp.n * C {
             return 0;
         }
-        let Some(fr) = frame::<C, K>(img, &sp) else {
+        let Some(fr) = frame::<C, K>(img, &sp, st) else {
             return 0;
         };
         let full = sp.n / 8;
@@ -1222,7 +1133,7 @@ mod avx2 {
     /// # Safety
     /// `o` is valid for 4 samples, or for C where `last`.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn store_px<const C: usize>(o: *mut f32, v: __m128, last: bool) {
         // SAFETY: the caller's.
         unsafe {
@@ -1239,7 +1150,7 @@ mod avx2 {
     /// # Safety
     /// As [`store_px`], for 2·C samples (+ 1 for 3 channels unless `last`).
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn store_pair<const C: usize>(o: *mut f32, v: __m256, last: bool) {
         // SAFETY: the caller's.
         unsafe {
@@ -1254,7 +1165,7 @@ mod avx2 {
 
     /// Lane offsets as an array, for per-pixel loads.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn to_array(v: __m256i) -> [usize; 8] {
         let mut a = [0i32; 8];
         // SAFETY: writes the 32 bytes of `a`.
@@ -1266,7 +1177,7 @@ mod avx2 {
     /// Lanes (q, q, q, q, q + 1, …) of `v`: the values of pixels q and q + 1,
     /// each across one 128-bit half.
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     fn pair_lanes(v: __m256, q: i32) -> __m256 {
         let (a, b) = (2 * q, 2 * q + 1);
         _mm256_permutevar8x32_ps(v, _mm256_setr_epi32(a, a, a, a, b, b, b, b))
@@ -1275,7 +1186,7 @@ mod avx2 {
     /// # Safety
     /// As for the calls in [`span`].
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn nearest<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
         let off = fr.offsets::<C, Nearest>(round(px), round(py));
         // SAFETY: reads at tap pixels inside the image (the caller's), writes
@@ -1285,6 +1196,7 @@ mod avx2 {
                 _mm256_storeu_ps(o, _mm256_i32gather_ps::<4>(fr.base, off));
             } else {
                 let idx = to_array(off);
+                prefetch_ahead(fr, &idx);
                 for (l, &i) in idx.iter().enumerate() {
                     let v = _mm_loadu_ps(fr.base.add(i));
                     store_px::<C>(o.add(l * C), v, last && l == 7);
@@ -1296,7 +1208,7 @@ mod avx2 {
     /// # Safety
     /// As for the calls in [`span`].
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn bilinear<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
         let off = fr.offsets::<C, Bilinear>(px.hi, py.hi);
         let (tx, ty) = (frac(px), frac(py));
@@ -1331,6 +1243,7 @@ mod avx2 {
                 _mm256_storeu_ps(o, lerp(t, b, ty));
             } else {
                 let idx = to_array(off);
+                prefetch_ahead(fr, &idx);
                 let s = fr.stride_px;
                 for q in 0..4 {
                     let (a0, a1) = (fr.base.add(idx[2 * q]), fr.base.add(idx[2 * q + 1]));
@@ -1349,7 +1262,7 @@ mod avx2 {
     /// # Safety
     /// As for the calls in [`span`].
     #[inline]
-    #[target_feature(enable = "avx2,fma")]
+    #[target_feature(enable = "avx2")]
     unsafe fn bicubic<const C: usize>(fr: &Frame, px: Lanes, py: Lanes, o: *mut f32, last: bool) {
         let idx = to_array(fr.offsets::<C, Bicubic>(px.hi, py.hi));
         let (wx, wy) = (catmull_rom8(frac(px)), catmull_rom8(frac(py)));
