@@ -292,7 +292,7 @@ fn split(x: Fx) -> (i64, f32) {
 /// the cubic convolution kernel with a = −1/2 (Keys 1981). They sum to 1 and
 /// give (0, 1, 0, 0) at t = 0.
 #[inline(always)]
-fn catmull_rom(t: f32) -> [f32; 4] {
+pub(crate) fn catmull_rom(t: f32) -> [f32; 4] {
     let t2 = t * t;
     let t3 = t2 * t;
     [

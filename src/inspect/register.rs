@@ -910,19 +910,7 @@ fn checked_stats(
 // Sampling
 // ---------------------------------------------------------------------------
 
-/// Catmull-Rom weights for taps −1, 0, 1, 2 around t ∈ [0, 1) (Keys 1981,
-/// a = −1/2); they sum to 1 and give (0, 1, 0, 0) at t = 0.
-#[inline(always)]
-fn catmull_rom(t: f32) -> [f32; 4] {
-    let t2 = t * t;
-    let t3 = t2 * t;
-    [
-        0.5 * (-t3 + 2.0 * t2 - t),
-        0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
-        0.5 * (-3.0 * t3 + 4.0 * t2 + t),
-        0.5 * (t3 - t2),
-    ]
-}
+use crate::resample::catmull_rom;
 
 /// Bicubic sampling of a masked plane: a position is usable when it lies in
 /// the hull of the pixel centres and all 16 taps (clamped to the edge) are
