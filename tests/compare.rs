@@ -115,11 +115,14 @@ fn run(sample: &Path) -> (Result<CompareResult, CompareError>, PathBuf) {
 /// Run the shared contract checker on `dir` with the exit status the CLI
 /// would return for `verdict`.
 fn check_results(dir: &Path, verdict: Verdict) {
-    let tool = Path::new("/work/shared/tools/check-results");
-    let tool = if tool.exists() {
-        tool.to_path_buf()
+    // The shared checker beside the checkout when present, else the copy
+    // kept in tests/tools/ (same file) so a lone clone tests too.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shared = root.join("../shared/tools/check-results");
+    let tool = if shared.is_file() {
+        shared
     } else {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/check-results")
+        root.join("tests/tools/check-results")
     };
     let out = std::process::Command::new("python3")
         .arg(&tool)
