@@ -427,9 +427,7 @@ mod tests {
             let d2 = ((x as f32 - 30.0).powi(2) + (y as f32 - 10.0).powi(2)).sqrt();
             if d1 < 2.0 {
                 8.0
-            } else if d1 < 4.0 {
-                4.0
-            } else if d2 < 3.0 {
+            } else if d1 < 4.0 || d2 < 3.0 {
                 4.0
             } else {
                 0.5

@@ -147,9 +147,7 @@ mod tests {
             mean[i] = 0.01; // dark
             warped[i] = 5.0;
         }
-        for i in 400..450 {
-            warped[i] = 100.0; // saturated sample
-        }
+        warped[400..450].fill(100.0); // saturated samples
         let est = estimate_gain(&warped, &mean, &valid, 1, 0.1, 100.0, &mut Vec::new());
         assert!((est.gain - 1.05).abs() < 1e-5, "estimated {}", est.gain);
         assert_eq!(est.samples, 550);
