@@ -500,7 +500,7 @@ fn detect_grid(s: &[Situation]) -> Option<Grid> {
         .iter()
         .take_while(|x| (x.phi_deg - first_phi).abs() < GRID_TOL_DEG)
         .count();
-    if n_theta == 0 || s.len() % n_theta != 0 {
+    if n_theta == 0 || !s.len().is_multiple_of(n_theta) {
         return None;
     }
     let thetas: Vec<f64> = s[..n_theta].iter().map(|x| x.theta_deg).collect();

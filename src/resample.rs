@@ -1094,7 +1094,7 @@ mod avx2 {
             return 0;
         };
         let full = sp.n / 8;
-        let chunks = full + usize::from(sp.n % 8 != 0);
+        let chunks = full + usize::from(!sp.n.is_multiple_of(8));
         let (mut px, mut py) = (lanes(sp.x, &st.x), lanes(sp.y, &st.y));
         let mut done = 0;
         for j in 0..chunks {
