@@ -36,10 +36,15 @@ fn back_rotation(c: &mut Criterion) {
             b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
         });
         for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
-            let rot = BackRotation { center_px: [191.5, 191.5], rotary_deg: 37.0, roi_px: roi };
-            g.bench_function(BenchmarkId::new(format!("{method:?}").to_lowercase(), channels), |b| {
-                b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap())
-            });
+            let rot = BackRotation {
+                center_px: [191.5, 191.5],
+                rotary_deg: 37.0,
+                roi_px: roi,
+            };
+            g.bench_function(
+                BenchmarkId::new(format!("{method:?}").to_lowercase(), channels),
+                |b| b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap()),
+            );
         }
     }
     g.finish();
@@ -59,10 +64,15 @@ fn back_rotation_large(c: &mut Criterion) {
             b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
         });
         for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
-            let rot = BackRotation { center_px: [511.5, 511.5], rotary_deg: 37.0, roi_px: roi };
-            g.bench_function(BenchmarkId::new(format!("{method:?}").to_lowercase(), channels), |b| {
-                b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap())
-            });
+            let rot = BackRotation {
+                center_px: [511.5, 511.5],
+                rotary_deg: 37.0,
+                roi_px: roi,
+            };
+            g.bench_function(
+                BenchmarkId::new(format!("{method:?}").to_lowercase(), channels),
+                |b| b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap()),
+            );
         }
     }
     g.finish();
