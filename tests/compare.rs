@@ -1,8 +1,9 @@
 //! `compare` end to end on the virtual rig (quick profile: 80 situations,
 //! 128² px): a golden model of three good parts, built once per test binary,
 //! against damaged, good, brightened, wrong, empty, mismatched, NaN-holding
-//! and truncated samples. Every result folder is checked with the shared
-//! contract checker `check-results`.
+//! and truncated samples, and turned ones for the azimuth compensation
+//! (also on synthetic anisotropic parts). Every result folder is checked
+//! with the shared contract checker `check-results`.
 
 use abtf_inspect::abtf::{AbtfHeader, AbtfReader, Metadata, SampleType, offsets, write_abtf};
 use abtf_inspect::build::{BuildOptions, build_abtf};
@@ -566,10 +567,369 @@ fn a_truncated_sample_is_an_error() {
     }
 }
 
+/// Synthetic anisotropic parts with an analytic response, so that a turned
+/// part is exact and the φ grid resolves the response: value at golden
+/// point g lit from golden-frame azimuth φ is
+/// `A(g) (1 + k sin²θ cos(φ − β(g)))`, A a textured level (for the
+/// registration), β a slowly varying preferred direction (a sheen). A part
+/// with `golden_from_sample` T shows, at sample pixel s in its situation at
+/// sample-frame azimuth φ_s, the point g = T(s) lit from φ_s + ψ (ψ =
+/// T.rotation_deg, counter-clockwise on screen).
+mod aniso {
+    use super::*;
+    use abtf_inspect::golden::NoiseModel;
+    use abtf_inspect::lighting::SituationTable;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    pub const SIZE: u32 = 64;
+
+    pub fn table() -> SituationTable {
+        let phis: Vec<f64> = (0..24).map(|k| 15.0 * k as f64).collect();
+        SituationTable::from_grid(&[30.0, 55.0, 80.0], &phis)
+    }
+
+    fn level(x: f64, y: f64) -> f64 {
+        const WAVES: [(f64, f64, f64); 6] = [
+            (11.0, 0.3, 0.1),
+            (13.0, 1.3, 1.7),
+            (15.0, 2.1, 0.4),
+            (17.0, 2.9, 2.2),
+            (19.0, 0.8, 3.0),
+            (23.0, 1.9, 0.9),
+        ];
+        let t: f64 = WAVES
+            .iter()
+            .map(|&(wl, dir, phase)| {
+                let k = std::f64::consts::TAU / wl;
+                (k * (x * dir.cos() + y * dir.sin()) + phase).sin()
+            })
+            .sum::<f64>()
+            / 3.0;
+        40.0 * (1.0 + 0.1 * t)
+    }
+
+    pub fn response(g: [f64; 2], theta_deg: f64, phi_deg: f64) -> f64 {
+        let beta = 0.4 + 0.6 * (g[0] / 40.0).sin() + 0.3 * (g[1] / 31.0).cos();
+        let k = 0.5 * theta_deg.to_radians().sin().powi(2);
+        level(g[0], g[1]) * (1.0 + k * (phi_deg.to_radians() - beta).cos())
+    }
+
+    /// A golden noise floor well below the response's change with a few
+    /// degrees of azimuth (shot noise of a deep well, 0.2 % relative).
+    pub fn noise() -> NoiseModel {
+        NoiseModel {
+            exposure_s: 0.01,
+            full_well_e: 1.0e6,
+            read_noise_e: 5.0,
+            bit_depth: 12,
+            relative_floor: 0.002,
+            storage_step: 0.0,
+        }
+    }
+
+    pub fn write_part(path: &Path, table: &SituationTable, t: Rigid, sigma: f64, seed: u64) {
+        let c = Rigid::image_center(SIZE, SIZE);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+        let n = Normal::new(0.0, sigma).unwrap();
+        let planes: Vec<Vec<f32>> = table
+            .situations()
+            .iter()
+            .map(|sit| {
+                let mut plane = Vec::with_capacity((SIZE * SIZE) as usize);
+                for y in 0..SIZE {
+                    for x in 0..SIZE {
+                        let g = t.apply(c, [f64::from(x), f64::from(y)]);
+                        let v = response(g, sit.theta_deg, sit.phi_deg + t.rotation_deg);
+                        plane.push((v + n.sample(&mut rng)) as f32);
+                    }
+                }
+                plane
+            })
+            .collect();
+        let header = AbtfHeader {
+            width: SIZE,
+            height: SIZE,
+            channels: 1,
+            sample_type: SampleType::F32,
+            value_scale: 1.0,
+            mm_per_px: 0.1,
+            situations: table.clone(),
+            metadata: Metadata {
+                part_id: path.file_stem().unwrap().to_string_lossy().into_owned(),
+                profile: "quick".into(),
+                ..Metadata::default()
+            },
+        };
+        write_abtf(path, header, &planes).unwrap();
+    }
+
+    /// A golden model of three good parts lying exactly as the reference.
+    pub fn golden(dir: &Path, table: &SituationTable) -> PathBuf {
+        let parts: Vec<PathBuf> = (0..3)
+            .map(|k| {
+                let p = dir.join(format!("aniso-good-{k}.abtf"));
+                write_part(&p, table, Rigid::IDENTITY, 0.05, 10 + k);
+                p
+            })
+            .collect();
+        let g = dir.join("aniso-golden");
+        let mut go = GoldenOptions::new(noise());
+        go.register = CompareOptions::from_profile(&quick()).register;
+        build_golden(&parts, &g, &go).unwrap();
+        g
+    }
+}
+
+fn max_score(r: &CompareResult) -> f32 {
+    r.anomaly.data.iter().copied().fold(0f32, f32::max)
+}
+
+#[test]
+fn a_turned_anisotropic_part_passes_only_with_azimuth_compensation() {
+    use abtf_inspect::inspect::planes::{AzimuthCompensation, AzimuthValue};
+    let dir = tempfile::tempdir().unwrap();
+    let golden = aniso::golden(dir.path(), &aniso::table());
+    // A good part turned +4° (counter-clockwise on screen) and shifted.
+    let sample = dir.path().join("aniso-turned.abtf");
+    aniso::write_part(
+        &sample,
+        &aniso::table(),
+        Rigid::new(1.3, -0.8, 4.0),
+        0.05,
+        99,
+    );
+    let profile = quick();
+    let run_with = |name: &str, azimuth: AzimuthCompensation, value: AzimuthValue| {
+        let mut opts = CompareOptions::from_profile(&profile);
+        opts.azimuth = azimuth;
+        opts.azimuth_value = value;
+        let out = dir.path().join(name);
+        let r = compare(&golden, &sample, &profile, &out, &opts).expect("compare");
+        check_results(&out, r.verdict);
+        (r, out)
+    };
+    let (off, off_dir) = run_with("off", AzimuthCompensation::Off, AzimuthValue::Envelope);
+    let psi = off.registration.golden_from_sample.rotation_deg;
+    assert!(
+        (psi - 4.0).abs() < 0.05,
+        "registered rotation {psi}, expected 4"
+    );
+    assert_eq!(off.verdict, Verdict::Fail, "{}", describe(&off));
+    assert!(
+        max_score(&off) > 8.0,
+        "uncompensated: largest score {} (the light is 4° off at every pixel)",
+        max_score(&off)
+    );
+    let s = summary(&off_dir);
+    assert_eq!(s["azimuth_compensation_deg"], 0.0);
+    assert_eq!(s["azimuth_compensation"]["applied"], false);
+
+    for value in [AzimuthValue::Envelope, AzimuthValue::Interpolated] {
+        let (r, out) = run_with(value.name(), AzimuthCompensation::OutsideGolden, value);
+        assert_eq!(r.verdict, Verdict::Pass, "{value:?}: {}", describe(&r));
+        assert!(
+            max_score(&r) < 4.0,
+            "{value:?}: largest score {} on a good part",
+            max_score(&r)
+        );
+        assert!(r.azimuth.applied && r.azimuth.compensated_situations == 72);
+        let s = summary(&out);
+        assert!(
+            (s["azimuth_compensation_deg"].as_f64().unwrap() - psi).abs() < 1e-12,
+            "{value:?}: summary {}",
+            s["azimuth_compensation"]
+        );
+        assert_eq!(s["azimuth_compensation"]["value"], value.name());
+        assert_eq!(s["azimuth_compensation"]["phi_step_deg"], 15.0);
+        // Turned beyond the golden parts (all at 0°): still warned about,
+        // saying that the azimuth was compensated.
+        assert!(
+            r.warnings
+                .iter()
+                .any(|w| w.contains("turned 4.00 deg") && w.contains("is compensated")),
+            "{:?}",
+            r.warnings
+        );
+    }
+
+    // The sign: interpolating at φ + ψ instead of φ − ψ doubles the error.
+    let (wrong, _) = run_with(
+        "wrong-sign",
+        AzimuthCompensation::Fixed(-psi),
+        AzimuthValue::Interpolated,
+    );
+    assert_eq!(wrong.verdict, Verdict::Fail);
+    assert!(
+        max_score(&wrong) > 1.5 * max_score(&off),
+        "compensating with −ψ: largest score {} vs {} uncompensated",
+        max_score(&wrong),
+        max_score(&off)
+    );
+}
+
+#[test]
+fn scattered_tables_are_not_compensated_and_keep_the_warning() {
+    use abtf_inspect::lighting::SituationTable;
+    // The same situations in θ-major order: not a φ-major grid, so there
+    // are no rings to interpolate along.
+    let grid = aniso::table();
+    let mut situations = grid.situations().to_vec();
+    situations.sort_by(|a, b| a.theta_deg.total_cmp(&b.theta_deg));
+    let table = SituationTable::new(situations);
+    assert!(table.grid().is_none());
+    let dir = tempfile::tempdir().unwrap();
+    let golden = aniso::golden(dir.path(), &table);
+    let sample = dir.path().join("aniso-turned.abtf");
+    aniso::write_part(&sample, &table, Rigid::new(1.3, -0.8, 4.0), 0.05, 99);
+    let profile = quick();
+    let out = dir.path().join("out");
+    let r = compare(
+        &golden,
+        &sample,
+        &profile,
+        &out,
+        &CompareOptions::from_profile(&profile),
+    )
+    .unwrap();
+    assert!(!r.azimuth.applied && r.azimuth.compensated_situations == 0);
+    assert!(r.azimuth.note.contains("not a grid"), "{:?}", r.azimuth);
+    assert!(
+        r.warnings
+            .iter()
+            .any(|w| w.contains("turned 4.00 deg") && w.contains("not compensated")),
+        "{:?}",
+        r.warnings
+    );
+    assert_eq!(summary(&out)["azimuth_compensation_deg"], 0.0);
+    check_results(&out, r.verdict);
+}
+
+#[test]
+fn compensation_sign_on_the_virtual_rig() {
+    use abtf_inspect::inspect::planes::{AzimuthCompensation, AzimuthValue};
+    use abtf_inspect::rig::sim::Placement;
+    // The fixture's product (coated plastic, quick profile), a good part
+    // turned 4° further than the reference part: +ψ must beat −ψ.
+    let f = fixture();
+    let reference = SimRig::new(&f.profile, "good-0", 1000, vec![]).unwrap();
+    let turned = reference.placement().rotation_deg + 4.0;
+    let rig = SimRig::new(&f.profile, "turned", 81, vec![]).unwrap();
+    let p = rig.placement();
+    let rig = rig.with_placement(Placement {
+        rotation_deg: turned,
+        ..p
+    });
+    let sample = f.dir.path().join(unique("turned") + ".abtf");
+    let bo = BuildOptions {
+        sample_type: f.profile.acquisition.sample_type,
+        profile_name: f.profile.name.clone(),
+        ..BuildOptions::default()
+    };
+    build_abtf(&rig, &bo, &sample).unwrap();
+    let over3 = |r: &CompareResult| r.anomaly.data.iter().filter(|&&v| v > 3.0).count();
+    let mut results = Vec::new();
+    for sign in [1.0, -1.0] {
+        let mut opts = CompareOptions::from_profile(&f.profile);
+        let out = f.dir.path().join(unique("sign"));
+        // The registered rotation, with the given sign, interpolated only.
+        let psi = compare(&f.golden, &sample, &f.profile, &out, &opts)
+            .unwrap()
+            .registration
+            .golden_from_sample
+            .rotation_deg;
+        assert!(
+            (psi + 4.0).abs() < 0.5,
+            "registered {psi}, expected about −4"
+        );
+        opts.azimuth = AzimuthCompensation::Fixed(sign * psi);
+        opts.azimuth_value = AzimuthValue::Interpolated;
+        let r = compare(&f.golden, &sample, &f.profile, &out, &opts).unwrap();
+        results.push((sign, max_score(&r), over3(&r)));
+    }
+    let (right, wrong) = (results[0], results[1]);
+    assert!(
+        right.1 < wrong.1 && right.2 < wrong.2,
+        "+ψ: largest score {:.2}, {} px above 3; −ψ: {:.2}, {} px",
+        right.1,
+        right.2,
+        wrong.1,
+        wrong.2
+    );
+}
+
+#[test]
+fn the_envelope_does_not_make_brushed_steel_worse() {
+    use abtf_inspect::inspect::planes::AzimuthCompensation;
+    use abtf_inspect::rig::sim::Placement;
+    // Brushed steel's highlight is a few degrees wide in φ: the quick
+    // profile's 45° step cannot interpolate it, and a part turned 4° from
+    // a golden model of parts at 0° fails either way. The envelope must not
+    // make it worse anywhere.
+    let dir = tempfile::tempdir().unwrap();
+    let mut profile = quick();
+    profile.sim.material = "brushed-steel".into();
+    let bo = BuildOptions {
+        sample_type: SampleType::F16,
+        profile_name: profile.name.clone(),
+        ..BuildOptions::default()
+    };
+    let placed = |id: &str, seed: u64, rotation_deg: f64| {
+        let rig = SimRig::new(&profile, id, seed, vec![]).unwrap();
+        let p = rig.placement();
+        let rig = rig.with_placement(Placement { rotation_deg, ..p });
+        let path = dir.path().join(format!("{id}.abtf"));
+        build_abtf(&rig, &bo, &path).unwrap();
+        path
+    };
+    let parts: Vec<PathBuf> = (0..3)
+        .map(|k| placed(&format!("steel-{k}"), 500 + k, 0.0))
+        .collect();
+    let golden = dir.path().join("golden");
+    let mut go = GoldenOptions::from_profile(&profile);
+    go.register = CompareOptions::from_profile(&profile).register;
+    build_golden(&parts, &golden, &go).unwrap();
+    let sample = placed("steel-turned", 102, 4.0);
+    let mut scores = Vec::new();
+    for mode in [AzimuthCompensation::Off, AzimuthCompensation::OutsideGolden] {
+        let mut opts = CompareOptions::from_profile(&profile);
+        opts.azimuth = mode;
+        let out = dir.path().join(mode.name());
+        let r = compare(&golden, &sample, &profile, &out, &opts).unwrap();
+        check_results(&out, r.verdict);
+        scores.push(r.anomaly.data);
+    }
+    // Per situation and gain the envelope's |z| is at most the
+    // uncompensated one; the gain comes from the interpolated values, so a
+    // pixel may move either way, but the map as a whole only improves.
+    let over = |s: &[f32], t: f32| s.iter().filter(|&&v| v > t).count();
+    let max = |s: &[f32]| s.iter().copied().fold(0f32, f32::max);
+    eprintln!(
+        "brushed steel turned 4°: px above 3: {} without, {} with the envelope; above 6: {} / {}; largest {:.2} / {:.2}",
+        over(&scores[0], 3.0),
+        over(&scores[1], 3.0),
+        over(&scores[0], 6.0),
+        over(&scores[1], 6.0),
+        max(&scores[0]),
+        max(&scores[1])
+    );
+    for t in [3.0, 6.0] {
+        assert!(
+            over(&scores[1], t) <= over(&scores[0], t),
+            "pixels above {t}: {} with the envelope, {} without",
+            over(&scores[1], t),
+            over(&scores[0], t)
+        );
+    }
+    assert!(max(&scores[1]) <= max(&scores[0]));
+}
+
 /// The confusion matrix of the classifier on the virtual rig: for each of
 /// three materials a golden model of three good parts, then parts with one
 /// random moderate defect of each class (several seeds) and good parts.
-/// Run with `cargo test --test compare confusion -- --ignored --nocapture`.
+/// Run with `cargo test --test compare confusion -- --ignored --nocapture`
+/// (`CONFUSION_AZIMUTH=off` or `=interpolated`: without azimuth
+/// compensation, or without its envelope).
 #[test]
 #[ignore = "measurement: scans ~80 parts (about a minute)"]
 fn confusion_matrix() {
@@ -606,7 +966,8 @@ fn confusion_matrix() {
         let mut go = GoldenOptions::from_profile(&profile);
         go.register = CompareOptions::from_profile(&profile).register;
         build_golden(&parts, &golden, &go).unwrap();
-        let opts = CompareOptions::from_profile(&profile);
+        let mut opts = CompareOptions::from_profile(&profile);
+        set_azimuth_from_env(&mut opts, "CONFUSION_AZIMUTH");
         let mut m = vec![vec![0usize; 7]; 5];
         for (row, kind) in DefectKind::ALL.iter().enumerate() {
             for s in 0..seeds {
@@ -701,6 +1062,19 @@ fn confusion_matrix() {
     eprintln!("all materials:\n{}", matrix_text(&total));
 }
 
+/// `VAR=off` (no azimuth compensation), `VAR=registered` (by the whole
+/// registered rotation) or `VAR=interpolated` (the interpolated value
+/// without the envelope), for the measurements.
+fn set_azimuth_from_env(opts: &mut CompareOptions, var: &str) {
+    use abtf_inspect::inspect::planes::{AzimuthCompensation, AzimuthValue};
+    match std::env::var(var).as_deref() {
+        Ok("off") => opts.azimuth = AzimuthCompensation::Off,
+        Ok("registered") => opts.azimuth = AzimuthCompensation::Registered,
+        Ok("interpolated") => opts.azimuth_value = AzimuthValue::Interpolated,
+        _ => {}
+    }
+}
+
 fn matrix_text(m: &[Vec<usize>]) -> String {
     let rows = ["scratch", "dent", "stain", "coating", "good"];
     let mut s = format!(
@@ -720,7 +1094,9 @@ fn matrix_text(m: &[Vec<usize>]) -> String {
 /// situations, 256² mono f16) against a golden model of three parts, and a
 /// plain streamed pass over the same bytes (decode every plane of the
 /// sample, the golden mean and the golden spread) in the same run. Run with
-/// `cargo test --release --test compare speed -- --ignored --nocapture`.
+/// `cargo test --release --test compare speed -- --ignored --nocapture`
+/// (`SPEED_AZIMUTH=off` or `=interpolated`: without azimuth compensation,
+/// or without its envelope).
 #[test]
 #[ignore = "measurement: scans four default-profile parts (release build recommended)"]
 fn speed_default_profile() {
@@ -750,7 +1126,8 @@ fn speed_default_profile() {
         SampleType::F16,
     );
     let golden = dir.path().join("golden");
-    let opts = CompareOptions::from_profile(&profile);
+    let mut opts = CompareOptions::from_profile(&profile);
+    set_azimuth_from_env(&mut opts, "SPEED_AZIMUTH");
     let mut go = GoldenOptions::from_profile(&profile);
     go.register = opts.register.clone();
     build_golden(&parts, &golden, &go).unwrap();

@@ -275,6 +275,130 @@ fn registration_is_applied() {
     );
 }
 
+/// A part of an anisotropic product turned by `t`: at sample pixel s in its
+/// situation at azimuth φ_s it shows golden point g = t(s) lit from
+/// golden-frame azimuth φ_s + ψ, the response `level(g) (1 + 0.4 cos(φ −
+/// β(g)))` (a sheen with a slowly varying preferred direction β).
+fn aniso_planes(h: &AbtfHeader, t: Rigid) -> Vec<Vec<f32>> {
+    let c = Rigid::image_center(h.width, h.height);
+    h.situations
+        .situations()
+        .iter()
+        .map(|sit| {
+            let mut plane = Vec::with_capacity((h.width * h.height) as usize);
+            for y in 0..h.height {
+                for x in 0..h.width {
+                    let g = t.apply(c, [f64::from(x), f64::from(y)]);
+                    let beta = 0.5 + 0.8 * (g[0] / 30.0).sin();
+                    let phi = (sit.phi_deg + t.rotation_deg).to_radians();
+                    let level = 50.0 + 10.0 * texture(g[0], g[1]);
+                    plane.push((level * (1.0 + 0.4 * (phi - beta).cos())) as f32);
+                }
+            }
+            plane
+        })
+        .collect()
+}
+
+#[test]
+fn azimuth_compensation_is_optional_and_recorded_per_part() {
+    use abtf_inspect::inspect::planes::AzimuthCompensation;
+    let dir = tempfile::tempdir().unwrap();
+    let phis: Vec<f64> = (0..24).map(|k| 15.0 * k as f64).collect();
+    let h = header(
+        W,
+        H,
+        1,
+        SituationTable::from_grid(&[30.0, 60.0], &phis),
+        "p",
+        "",
+    );
+    let write = |name: &str, t: Rigid| {
+        let path = dir.path().join(name);
+        let mut h = h.clone();
+        h.metadata.part_id = name.into();
+        write_abtf(&path, h.clone(), &aniso_planes(&h, t)).unwrap();
+        path
+    };
+    let a = write("A.abtf", Rigid::IDENTITY);
+    let b = write("B.abtf", Rigid::new(0.6, -0.4, 3.0));
+    let ra = AbtfReader::open(&a).unwrap();
+    // RMS of golden mean − part A (the reference) over the interior.
+    let rms_vs_a = |model: &GoldenModel| {
+        let mut mean = vec![0f32; model.samples_per_plane()];
+        let (mut e, mut n) = (0f64, 0usize);
+        for i in 0..model.situation_count() {
+            model.mean_plane(i, &mut mean).unwrap();
+            let pa = ra.plane_f32(i).unwrap();
+            for y in 6..H as usize - 6 {
+                for x in 6..W as usize - 6 {
+                    let k = y * W as usize + x;
+                    e += f64::from(mean[k] - pa[k]).powi(2);
+                    n += 1;
+                }
+            }
+        }
+        (e / n as f64).sqrt()
+    };
+    let mut results = Vec::new();
+    for mode in [AzimuthCompensation::Off, AzimuthCompensation::Registered] {
+        let g = dir.path().join(mode.name());
+        let mut o = opts();
+        o.azimuth = mode;
+        let report = build_golden(&[a.clone(), b.clone()], &g, &o).unwrap();
+        let model = GoldenModel::open(&g).unwrap();
+        let parts = model.parts();
+        assert_eq!(
+            parts[0].azimuth_compensation_deg, 0.0,
+            "{mode:?}: reference"
+        );
+        let psi = parts[1].golden_from_sample.rotation_deg;
+        assert!((psi - 3.0).abs() < 0.02, "{mode:?}: registered {psi}");
+        let want = if mode == AzimuthCompensation::Off {
+            0.0
+        } else {
+            psi
+        };
+        assert_eq!(parts[1].azimuth_compensation_deg, want, "{mode:?}: part B");
+        assert_eq!(
+            report.added[1].azimuth_compensation_deg, want,
+            "{mode:?}: report"
+        );
+        results.push((g, rms_vs_a(&model)));
+    }
+    // Part B seen at φ + 3° differs from A by up to 0.4·60·sin 3° ≈ 1.3;
+    // interpolated at φ − ψ over 15° steps by ≈ 0.1.
+    let (off, on) = (results[0].1, results[1].1);
+    eprintln!("golden mean vs reference: RMS {on:.3} compensated, {off:.3} not");
+    assert!(
+        on < 0.25 * off,
+        "mean vs reference: RMS {on} compensated, {off} not"
+    );
+
+    // golden.json records it per part; a model written before the key
+    // existed still opens and reads 0.
+    let g = &results[1].0;
+    let path = g.join(INFO_FILE);
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let recorded = json["parts"][1]["azimuth_compensation_deg"]
+        .as_f64()
+        .unwrap();
+    assert!((recorded - 3.0).abs() < 0.02, "golden.json: {recorded}");
+    for part in json["parts"].as_array_mut().unwrap() {
+        part.as_object_mut()
+            .unwrap()
+            .remove("azimuth_compensation_deg");
+    }
+    std::fs::write(&path, serde_json::to_vec_pretty(&json).unwrap()).unwrap();
+    let old = GoldenModel::open(g).unwrap();
+    assert!(
+        old.parts()
+            .iter()
+            .all(|p| p.azimuth_compensation_deg == 0.0)
+    );
+}
+
 fn compare_models(all: &GoldenModel, ext: &GoldenModel) {
     assert_eq!(all.count(), ext.count());
     assert_eq!(all.valid_count(), ext.valid_count(), "per-pixel counts");

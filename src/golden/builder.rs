@@ -12,6 +12,13 @@
 //! ABTF writers. Peak memory is about threads × (a few planes); the parts
 //! themselves are only mapped.
 //!
+//! Azimuth compensation (`GoldenOptions::azimuth`, off by default, see
+//! `docs/golden-format.md` for the measurements): a part turned by ψ
+//! relative to the reference then accumulates, for golden situation φ, its
+//! planes of the same θ ring interpolated at φ − ψ (`inspect::planes`),
+//! decoded per part and situation without a cache, so the memory stays a
+//! few planes per worker.
+//!
 //! Validity is per pixel: a golden pixel whose source position in a part
 //! falls outside that part's image is not accumulated for that part, so the
 //! count is a per-pixel plane, not one number. The reference part covers
@@ -32,6 +39,7 @@ use super::welford;
 use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::image_buf::ImageF32;
+use crate::inspect::planes::{AzimuthBlend, blend_decoded};
 use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
 use rayon::prelude::*;
@@ -350,8 +358,11 @@ fn display_path(p: &Path) -> String {
 
 /// Per-worker buffers of the accumulation, one situation at a time.
 struct Work {
-    /// The plane of one part, in the part's frame.
+    /// The plane of one part, in the part's frame (blended over φ for a
+    /// part with azimuth compensation).
     img: ImageF32,
+    /// Decoded planes while blending.
+    scratch: Vec<Vec<f32>>,
     /// The same plane warped into the golden frame, and where it is valid.
     warped: ImageF32,
     valid: Vec<bool>,
@@ -369,6 +380,7 @@ impl Work {
         let spp = pixels * frame.channels as usize;
         Self {
             img: ImageF32::new(frame.width, frame.height, frame.channels),
+            scratch: Vec::new(),
             warped: ImageF32::new(frame.width, frame.height, frame.channels),
             valid: vec![false; pixels],
             mean: vec![0.0; spp],
@@ -405,10 +417,14 @@ fn fold_plane(
 }
 
 /// How a part reaches the golden frame: `None` for the reference part of a
-/// new model (identity, no resampling), else the registration result.
+/// new model (identity, no resampling), else the registration result and,
+/// when the azimuth is compensated (`GoldenOptions::azimuth`, off by
+/// default), the blend of its planes over φ that gives each golden situation
+/// (see `inspect::planes`).
 struct Placement {
     rigid: Option<Rigid>,
     result: Option<RegistrationResult>,
+    blend: Option<AzimuthBlend>,
 }
 
 impl Placement {
@@ -509,6 +525,7 @@ pub(crate) fn run(
                 Placement {
                     rigid: None,
                     result: None,
+                    blend: None,
                 }
             } else {
                 let img = registration_image(&part.reader)?;
@@ -520,9 +537,17 @@ pub(crate) fn run(
                         source,
                     }
                 })?;
+                // The part lit from its own azimuth φ − ψ is what the
+                // reference shows at φ.
+                let blend = opts
+                    .azimuth
+                    .shift_for(r.golden_from_sample.rotation_deg, [0.0, 0.0])
+                    .and_then(|shift| AzimuthBlend::new(&part.reader.header().situations, shift))
+                    .filter(|b| !b.is_identity());
                 Placement {
                     rigid: Some(r.golden_from_sample),
                     result: Some(r),
+                    blend,
                 }
             };
             progress(&GoldenProgress::Registered {
@@ -594,6 +619,7 @@ pub(crate) fn run(
             residual: pl.result.as_ref().map_or(0.0, |r| r.residual),
             ncc: pl.result.as_ref().map_or(1.0, |r| r.ncc),
             valid_fraction: vf,
+            azimuth_compensation_deg: pl.blend.as_ref().map_or(0.0, |b| b.shift_deg()),
         })
         .collect();
     let storage_step = inputs
@@ -672,7 +698,17 @@ pub(crate) fn run(
             w.n.fill(0);
             let ch = frame.channels as usize;
             for (part, placement) in inputs.iter().zip(&placements) {
-                part.reader.read_plane_f32(i, &mut w.img.data)?;
+                match &placement.blend {
+                    None => part.reader.read_plane_f32(i, &mut w.img.data)?,
+                    // The part's planes blended at φ − ψ, decoded per part
+                    // and situation (no cache: it would hold planes per
+                    // part and worker).
+                    Some(b) => {
+                        blend_decoded(b.recipe(i), &mut w.img.data, &mut w.scratch, |j, buf| {
+                            part.reader.read_plane_f32(j, buf)
+                        })?
+                    }
+                }
                 match &placement.rigid {
                     None => fold_plane(&w.img.data, None, ch, &mut w.mean, &mut w.m2, &mut w.n),
                     Some(rigid) => {

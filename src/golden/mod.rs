@@ -14,6 +14,11 @@
 //!   mean and M2 persisted, and a Chan merge when parts are added later, so
 //!   [`extend_golden`] continues exactly as if all parts had been given at
 //!   once (up to the f32 rounding of the stored planes).
+//! - **Lighting azimuth left as measured.** A part turned by ψ was lit
+//!   from azimuths shifted by ψ; the spread over the parts' rotations is
+//!   what lets `compare` tolerate the azimuth effects the φ grid cannot
+//!   resolve, so interpolating each part to the reference's azimuths is an
+//!   option ([`GoldenOptions::azimuth`]), off by default.
 //! - **A floor from physics.** The spread is never below the sensor's noise
 //!   ([`NoiseModel`]), so a model of a single good part already works.
 //! - **Streaming.** One situation per worker at a time, read from the parts'
@@ -35,6 +40,7 @@ pub use noise::NoiseModel;
 pub use welford::{RunningStats, sample_variance};
 
 use crate::abtf::AbtfError;
+use crate::inspect::planes::AzimuthCompensation;
 use crate::inspect::{RegisterError, RegisterOptions, Rigid};
 use crate::profile::{Profile, Resample};
 use crate::resample::ResampleError;
@@ -53,6 +59,14 @@ pub struct GoldenOptions {
     pub resample: Resample,
     /// Registration of each part to the reference part.
     pub register: RegisterOptions,
+    /// Whether the lighting azimuth of a part turned relative to the
+    /// reference is compensated by interpolating its planes over φ
+    /// (`inspect::planes`). Off by default: the uncompensated spread over
+    /// the parts' rotations is what tolerates the azimuth effects the φ
+    /// grid cannot resolve, and a compensated (tighter) model made
+    /// `compare` worse on the virtual rig for brushed steel and woven
+    /// textile (`docs/golden-format.md`).
+    pub azimuth: AzimuthCompensation,
     /// [`build_golden`]: replace a golden model already at the output path
     /// (atomically) instead of refusing. Never replaces anything that is not
     /// a golden model.
@@ -80,6 +94,7 @@ impl GoldenOptions {
             noise,
             resample: Resample::Bilinear,
             register: RegisterOptions::default(),
+            azimuth: AzimuthCompensation::Off,
             replace: false,
             cancel: None,
         }

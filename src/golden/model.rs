@@ -67,6 +67,12 @@ pub struct GoldenPart {
     pub ncc: f64,
     /// Fraction of golden pixels the part covers after the warp.
     pub valid_fraction: f64,
+    /// Azimuth compensation: golden situation φ took the part at its own
+    /// azimuth φ − this (degrees; the part's registered rotation). 0 for
+    /// the reference, for parts not compensated (scattered situation
+    /// tables, compensation off) and in models written before it existed.
+    #[serde(default)]
+    pub azimuth_compensation_deg: f64,
 }
 
 /// The contents of `golden.json`.

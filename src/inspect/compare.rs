@@ -14,16 +14,22 @@
 //!    transform that would turn into a flood of false defects.
 //! 3. **Score** (first streamed pass, situations in parallel chunks, one
 //!    accumulator per worker): per situation read and decode the sample
-//!    plane, warp it into the golden frame, read the golden mean and
-//!    spread, estimate the situation's gain ([`super::normalize`]), and fold
-//!    the signed z of every pixel into per-pixel and per-situation
-//!    aggregates ([`super::deviation`]). No plane outlives its iteration.
+//!    planes, blend them at the sample-frame azimuth φ − ψ that golden φ
+//!    needs (the part is turned by ψ: azimuth compensation,
+//!    [`super::planes`]), warp into the golden frame (and the plane itself,
+//!    for the envelope of the two values), read the golden mean and spread,
+//!    estimate the situation's gain ([`super::normalize`]), and fold the
+//!    signed z of every pixel into per-pixel and per-situation aggregates
+//!    ([`super::deviation`]). Situations go ring by ring with φ ascending
+//!    and a two-plane cache per worker decodes each sample plane about
+//!    once; no other plane outlives its iteration.
 //! 4. **Segment** the anomaly map (per pixel the `score_rank`-th largest |z|)
 //!    into defects ([`super::defects`]).
 //! 5. **Angular responses** (second pass, defect pixels only): per situation
 //!    the mean z, mean |z| and dipole over each defect, from the stored
 //!    bytes of the planes (checksummed again, but not decoded or warped as a
-//!    whole), which classify the defect and tell where it shows most.
+//!    whole; the same azimuth blend and envelope, bit for bit), which
+//!    classify the defect and tell where it shows most.
 //! 6. **Verdict** from the profile's rules ([`super::verdict`]) and the
 //!    **outputs** of the DESIGN.md contract ([`super::output`]).
 
@@ -33,7 +39,10 @@ use super::deviation::{
 };
 use super::normalize::estimate_gain;
 use super::output::{self, SummaryContext};
-use super::planes::{PlaneView, registration_image_checked};
+use super::planes::{
+    AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, BlendView, PlaneCache,
+    PlaneView, Recipe, envelope_value, max_phi_step_deg, registration_image_checked,
+};
 use super::verdict::{self, RuleOutcome, Verdict};
 use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register, warp_rigid_into};
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
@@ -69,6 +78,12 @@ pub struct CompareOptions {
     /// How sample planes are warped into the golden frame; `None` (default):
     /// the method the golden model was built with.
     pub resample: Option<Resample>,
+    /// How the lighting azimuth of a turned sample is compensated
+    /// (default: by the registered rotation; see `inspect::planes`).
+    pub azimuth: AzimuthCompensation,
+    /// What value a compensated situation is judged by (default: the
+    /// envelope of the uncompensated and the interpolated value).
+    pub azimuth_value: AzimuthValue,
     /// Set it to stop early; the call then fails with
     /// [`CompareError::Cancelled`] and writes nothing.
     pub cancel: Option<Arc<AtomicBool>>,
@@ -157,6 +172,8 @@ pub struct CompareResult {
     pub mask: GrayImage,
     /// Stored anomaly value = score × this.
     pub anomaly_scale: f64,
+    /// What was done about the sample's lighting azimuth.
+    pub azimuth: AzimuthSummary,
     /// Things worth knowing that did not stop the comparison.
     pub warnings: Vec<String>,
     /// Where the results were written.
@@ -239,7 +256,7 @@ pub fn compare(
 
     // 2. Register.
     let t = Instant::now();
-    let (sample_reg, _) = registration_image_checked(&reader)?;
+    let (sample_reg, bad_per_plane) = registration_image_checked(&reader)?;
     timings.registration_image_s = t.elapsed().as_secs_f64();
     if cancelled() {
         return Err(CompareError::Cancelled);
@@ -256,7 +273,16 @@ pub fn compare(
     drop(sample_reg);
     timings.register_s = t.elapsed().as_secs_f64();
     let gfs = registration.golden_from_sample;
-    rotation_warning(&golden, &gfs, &mut warnings);
+    let golden_range = golden_rotation_range(&golden);
+    let (blend, azimuth) = azimuth_blend(
+        &reader,
+        &gfs,
+        golden_range,
+        opts.azimuth,
+        opts.azimuth_value,
+    );
+    let envelope = opts.azimuth_value == AzimuthValue::Envelope;
+    azimuth_warning(&gfs, &azimuth, &mut warnings);
 
     // 3. Score.
     let t = Instant::now();
@@ -273,41 +299,66 @@ pub fn compare(
         source,
     })?;
     let spread_model = SpreadModel::new(golden.valid_count(), width, height, ch, noise);
+    // Chunks of the blend's order (ring by ring, φ ascending), so that a
+    // worker's consecutive situations share a sample plane and its cache
+    // decodes each plane about once.
     let threads = rayon::current_num_threads().max(1);
     let chunk = n_sit.div_ceil(threads).max(1);
-    let starts: Vec<usize> = (0..n_sit).step_by(chunk).collect();
-    let parts: Vec<(PixelAccum, Vec<SituationScore>)> = starts
-        .par_iter()
-        .map(|&start| {
-            let end = (start + chunk).min(n_sit);
+    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = blend
+        .order()
+        .par_chunks(chunk)
+        .map(|situations| {
             let mut acc = PixelAccum::new(pixels, rank);
-            let mut stats = Vec::with_capacity(end - start);
+            let mut stats = Vec::with_capacity(situations.len());
             let spp = reader.samples_per_plane();
             let mut src = ImageF32::new(width, height, ch as u32);
+            let mut cache = PlaneCache::new();
             let mut warped = ImageF32::new(0, 0, 0);
             let mut valid = Vec::new();
+            let mut plain = ImageF32::new(0, 0, 0);
+            let mut valid_plain = Vec::new();
             let mut mean = vec![0f32; spp];
             let mut m2 = vec![0f32; spp];
             let mut spread = vec![0f32; spp];
             let mut scratch = Vec::new();
             let mut sat = Vec::new();
-            for i in start..end {
+            for &i in situations {
                 if cancelled() {
                     return Err(CompareError::Cancelled);
                 }
+                // The sample at golden situation i: its planes blended at
+                // sample-frame azimuth φ_i − ψ, then warped.
+                let decode = |j: usize, buf: &mut [f32]| {
+                    PlaneView::open(&reader, j).map(|v| {
+                        v.decode_into(buf);
+                    })
+                };
+                let warp_err = |source| CompareError::Warp {
+                    sample: sample.to_path_buf(),
+                    source,
+                };
+                let recipe = blend.recipe(i);
+                cache.blend_into(recipe, &mut src.data, decode)?;
                 let mut st = SituationScore {
-                    non_finite_values: PlaneView::open(&reader, i)?.decode_into(&mut src.data),
+                    non_finite_values: bad_per_plane.get(i).copied().unwrap_or(0),
                     ..SituationScore::default()
                 };
-                warp_rigid_into(&src, &gfs, method, &mut warped, &mut valid).map_err(|source| {
-                    CompareError::Warp {
-                        sample: sample.to_path_buf(),
-                        source,
-                    }
-                })?;
+                warp_rigid_into(&src, &gfs, method, &mut warped, &mut valid).map_err(warp_err)?;
+                let two_values = envelope && !recipe.is_single(i);
+                if two_values {
+                    // And the plane itself, uncompensated (usually held by
+                    // the cache: it is one of the blended planes).
+                    cache.blend_into(&Recipe::single(i), &mut src.data, decode)?;
+                    warp_rigid_into(&src, &gfs, method, &mut plain, &mut valid_plain)
+                        .map_err(warp_err)?;
+                }
                 golden.mean_plane(i, &mut mean)?;
                 golden.m2_plane(i, &mut m2)?;
                 spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                // The gain from the interpolated value, also for the
+                // envelope: the uncompensated one is biased by the very
+                // azimuth shift being compensated (with it the synthetic
+                // turned sheen of tests/compare.rs failed, peak score 9.3).
                 let g = estimate_gain(
                     &warped.data,
                     &mean,
@@ -320,6 +371,16 @@ pub fn compare(
                 st.gain = g.gain;
                 st.gain_samples = g.samples;
                 st.rejected = !(g.gain >= 1.0 / MAX_GAIN_FACTOR && g.gain <= MAX_GAIN_FACTOR);
+                if two_values {
+                    // The envelope.
+                    let gain = g.gain as f32;
+                    for ((w, &p), &m) in warped.data.iter_mut().zip(&plain.data).zip(&mean) {
+                        *w = envelope_value(p, *w, m * gain);
+                    }
+                    for (v, &vp) in valid.iter_mut().zip(&valid_plain) {
+                        *v = *v && vp;
+                    }
+                }
                 if !st.rejected {
                     score_plane(
                         i as u32,
@@ -336,15 +397,17 @@ pub fn compare(
                         &mut st,
                     );
                 }
-                stats.push(st);
+                stats.push((i, st));
             }
             Ok((acc, stats))
         })
         .collect::<Result<_, CompareError>>()?;
-    let mut stats = Vec::with_capacity(n_sit);
+    let mut stats = vec![SituationScore::default(); n_sit];
     let mut acc: Option<PixelAccum> = None;
     for (a, s) in parts {
-        stats.extend(s);
+        for (i, st) in s {
+            stats[i] = st;
+        }
         match acc.as_mut() {
             None => acc = Some(a),
             Some(x) => x.merge(&a),
@@ -387,6 +450,8 @@ pub fn compare(
         &seg.regions,
         &gfs,
         method,
+        &blend,
+        envelope,
         &lim,
         low,
         &stats,
@@ -490,6 +555,7 @@ pub fn compare(
         anomaly,
         mask: seg.mask,
         anomaly_scale: ANOMALY_SCALE,
+        azimuth,
         warnings,
         out_dir: out_dir.to_path_buf(),
     };
@@ -645,30 +711,109 @@ fn collect_warnings(
 type DefectPixel = (usize, usize, usize, [f64; 2]);
 
 /// Degrees by which a sample's rotation may lie outside the rotations of
-/// the golden parts before a warning.
+/// the golden parts before a warning (and, by default, azimuth
+/// compensation).
 pub const ROTATION_SPAN_MARGIN_DEG: f64 = 1.0;
 
-/// The ABTF is back-rotated by the turntable angle only, so a part placed
-/// turned by ψ sees every lighting azimuth shifted by ψ in its own frame.
-/// Isotropic materials do not care; anisotropic ones (brushed metal, turned
-/// grooves, textile) change their highlights with it, and the golden spread
-/// only covers the rotations its parts had. Measured on the virtual rig
-/// (default profile, brushed steel): a sample turned 2° beyond the golden
-/// parts showed large faint regions (scores 6-15) far from the centre.
-fn rotation_warning(golden: &GoldenModel, gfs: &Rigid, warnings: &mut Vec<String>) {
-    let rotations = golden
+/// The rotations [lo, hi] the golden model's parts lay at, as far as its
+/// spread is concerned: each part's registered rotation less the azimuth
+/// compensation it had (a compensated part stands for the reference's
+/// azimuths). The reference counts, at 0.
+pub fn golden_rotation_range(golden: &GoldenModel) -> [f64; 2] {
+    let (lo, hi) = golden
         .parts()
         .iter()
-        .map(|p| p.golden_from_sample.rotation_deg);
-    let (lo, hi) = rotations.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| {
-        (lo.min(r), hi.max(r))
-    });
+        .map(|p| p.golden_from_sample.rotation_deg - p.azimuth_compensation_deg)
+        .filter(|r| r.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| {
+            (lo.min(r), hi.max(r))
+        });
+    if lo <= hi { [lo, hi] } else { [0.0, 0.0] }
+}
+
+/// The recipe of sample planes for each golden situation and its summary:
+/// compensation by `mode` where the sample's table is a grid, else plane i
+/// for situation i.
+fn azimuth_blend(
+    reader: &AbtfReader,
+    gfs: &Rigid,
+    golden_range: [f64; 2],
+    mode: AzimuthCompensation,
+    value: AzimuthValue,
+) -> (AzimuthBlend, AzimuthSummary) {
+    let table = &reader.header().situations;
+    let n = table.len();
+    let step = table.grid().map_or(0.0, max_phi_step_deg);
+    let covered = [
+        golden_range[0] - ROTATION_SPAN_MARGIN_DEG,
+        golden_range[1] + ROTATION_SPAN_MARGIN_DEG,
+    ];
+    let summary = |blend: &AzimuthBlend, shift: f64, note: &str| AzimuthSummary {
+        mode: mode.name(),
+        value: value.name(),
+        applied: !blend.is_identity(),
+        shift_deg: if blend.is_identity() { 0.0 } else { shift },
+        golden_rotation_range_deg: golden_range,
+        covered_rotation_range_deg: covered,
+        phi_step_deg: step,
+        compensated_situations: blend.compensated(),
+        situations: n,
+        note: note.into(),
+    };
+    let (blend, shift, note) = match mode.shift_for(gfs.rotation_deg, covered) {
+        None => (None, 0.0, "compensation is off"),
+        Some(shift) => match AzimuthBlend::new(table, shift) {
+            Some(b) => (Some(b), shift, ""),
+            None if table.grid().is_none() => (
+                None,
+                0.0,
+                "the situation table is not a grid: no phi rings to interpolate along",
+            ),
+            None => (None, 0.0, "the situation grid has a single phi"),
+        },
+    };
+    let note = match &blend {
+        Some(b) if b.is_identity() && mode == AzimuthCompensation::OutsideGolden => {
+            "the sample's rotation lies within the rotations the golden parts' spread covers"
+        }
+        Some(b) if b.is_identity() => "no azimuth shift",
+        _ => note,
+    };
+    let blend = blend.unwrap_or_else(|| AzimuthBlend::identity(n));
+    let s = summary(&blend, shift, note);
+    (blend, s)
+}
+
+/// A part placed turned by ψ sees every lighting azimuth shifted by ψ in
+/// its own frame. Without compensation the golden spread only covers the
+/// rotations its parts had: measured on the virtual rig (default profile,
+/// brushed steel), a sample turned 2° beyond the golden parts showed large
+/// faint regions (scores 6-15), one turned 4.1° (1.8° beyond) a false
+/// region of 44 mm² with peak score 1156. The envelope compensation removes
+/// most of it (that sample: the scratch and the dent, and two faint regions
+/// of 3.7 and 1.0 mm², peaks 9.8 and 6.6), but where the φ grid does not
+/// resolve the response (brushed steel's narrow highlights, a few degrees
+/// wide against a 15° step) only the golden parts' rotations help, whatever
+/// ψ is relative to the step. So the warning stays, and says whether the
+/// azimuth was compensated.
+fn azimuth_warning(gfs: &Rigid, azimuth: &AzimuthSummary, warnings: &mut Vec<String>) {
+    let [lo, hi] = azimuth.golden_rotation_range_deg;
+    let [clo, chi] = azimuth.covered_rotation_range_deg;
     let r = gfs.rotation_deg;
-    if lo.is_finite() && (r < lo - ROTATION_SPAN_MARGIN_DEG || r > hi + ROTATION_SPAN_MARGIN_DEG) {
-        warnings.push(format!(
-            "the sample is turned {r:.2} deg relative to the golden reference, outside the golden parts' range [{lo:.2}, {hi:.2}] deg; anisotropic materials may show false regions (add good parts that cover the placement tolerance)"
-        ));
+    if (clo..=chi).contains(&r) {
+        return;
     }
+    let what = if azimuth.applied {
+        format!(
+            "its lighting azimuth is compensated by {:.2} deg by interpolating over phi (step {:.1} deg), which cannot resolve narrow highlights",
+            azimuth.shift_deg, azimuth.phi_step_deg
+        )
+    } else {
+        format!("its lighting azimuth is not compensated ({})", azimuth.note)
+    };
+    warnings.push(format!(
+        "the sample is turned {r:.2} deg relative to the golden reference, outside the golden parts' range [{lo:.2}, {hi:.2}] deg, and {what}; anisotropic materials may show false regions (add good parts that cover the placement tolerance)"
+    ));
 }
 
 /// Per-defect sums of one situation.
@@ -692,6 +837,8 @@ fn angular_responses(
     regions: &[defects::Region],
     gfs: &Rigid,
     method: Resample,
+    blend: &AzimuthBlend,
+    envelope: bool,
     lim: &ScoreLimits,
     low: f32,
     stats: &[SituationScore],
@@ -726,7 +873,14 @@ fn angular_responses(
                 return Ok(accs);
             }
             let inv_gain = (1.0 / stats[i].gain) as f32;
-            let sv = PlaneView::open(reader, i)?;
+            let gain = stats[i].gain as f32;
+            // The same values as the scoring pass: the blend of sample
+            // planes and, for the envelope, the plane itself.
+            let recipe = blend.recipe(i);
+            let sv = BlendView::open(reader, recipe)?;
+            let pv = (envelope && !recipe.is_single(i))
+                .then(|| PlaneView::open(reader, i))
+                .transpose()?;
             let mv = PlaneView::open(golden.mean_reader(), i)?;
             let m2v = PlaneView::open(golden.m2_reader(), i)?;
             // The M2 summed-area tables: the pooled spread needs whole
@@ -743,8 +897,14 @@ fn angular_responses(
                         let Some(v) = pw.sample(x, y, k, ch, |j| sv.get(j)) else {
                             continue 'pixel;
                         };
-                        s[k] = v;
                         m[k] = mv.get(p * ch + k);
+                        s[k] = match &pv {
+                            None => v,
+                            Some(pv) => match pw.sample(x, y, k, ch, |j| pv.get(j)) {
+                                Some(plain) => envelope_value(plain, v, m[k] * gain),
+                                None => continue 'pixel,
+                            },
+                        };
                         sd[k] = spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k]);
                     }
                     if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {

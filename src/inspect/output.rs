@@ -322,6 +322,8 @@ fn summary_json(
             "transform": "golden_from_sample: g = c + M(R)(s - c) + (dx, dy), c = image centre",
         },
         "anomaly_scale": r.anomaly_scale,
+        "azimuth_compensation_deg": r.azimuth.shift_deg,
+        "azimuth_compensation": r.azimuth,
         "anomaly": {
             "score": "per pixel, the score_rank-th largest |z| over the lighting situations; z = (sample / gain - golden mean) / golden spread",
             "score_rank": i.score_rank,

@@ -7,11 +7,43 @@
 //! one would swamp the registration image). Here a non-finite stored float
 //! becomes NaN, is counted, and the scoring treats it as not scored.
 //! Integer files cannot hold non-finite values.
+//!
+//! # Azimuth compensation
+//!
+//! The ABTF is back-rotated by the turntable angle only. A part that lies
+//! turned by ψ relative to the golden reference (registration:
+//! `golden_from_sample.rotation_deg = ψ`, positive = counter-clockwise on
+//! screen) was lit, in its plane at sample-frame azimuth φ_s, from golden-
+//! frame azimuth φ_s + ψ: warping the plane fixes where each part point is,
+//! not where the light came from. Isotropic materials hardly care;
+//! anisotropic ones (brushed metal, turned grooves, textile sheen) move
+//! their highlights with the light. So the response that golden situation
+//! (θ_i, φ_i) needs is the part's at sample-frame azimuth φ_i − ψ,
+//! interpolated along its θ ring with the shared lighting weights
+//! ([`Grid::weights`]`(θ_i, φ_i − ψ)`: on a ring that is the two φ
+//! neighbours, wrap and uneven φ steps included), then warped into the
+//! golden frame. The warp is linear, so blending first and warping once is
+//! the same as warping both planes and blending, at half the cost.
+//!
+//! [`AzimuthBlend`] holds those weights ([`Recipe`]s), [`PlaneCache`]
+//! decodes each plane about once when the situations are visited in
+//! [`AzimuthBlend::order`] (ring by ring, φ ascending), and [`BlendView`]
+//! gives the same values sample by sample (the compare's second pass).
+//!
+//! Interpolation is only as good as the φ grid resolves the response:
+//! brushed steel's highlight is a few degrees wide in φ at θ ≥ 45°, and a
+//! 15° (or 45°) step cannot interpolate it. `compare` therefore judges a
+//! compensated situation by the [`envelope_value`] of the uncompensated and
+//! the interpolated value, and the golden builder does not compensate by
+//! default (measurements in `docs/inspection.md`). Scattered (dome) tables
+//! have no φ rings to interpolate along; they are not compensated.
 
 use crate::abtf::{AbtfError, AbtfReader, SampleType};
 use crate::image_buf::ImageF32;
+use crate::lighting::{Grid, SituationTable};
 use half::f16;
 use rayon::prelude::*;
+use serde::Serialize;
 
 /// The checksum-verified stored bytes of one plane, read sample by sample.
 #[derive(Clone, Copy)]
@@ -158,6 +190,490 @@ pub fn registration_image_checked(reader: &AbtfReader) -> Result<(ImageF32, Vec<
     Ok((image, bad_per_plane))
 }
 
+/// How the lighting azimuth of a part that lies turned relative to the
+/// golden frame is compensated (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum AzimuthCompensation {
+    /// By the registered rotation ψ when it lies outside the rotations
+    /// the golden spread covers, [lo, hi] (the golden parts' rotations, with
+    /// a margin): golden situation φ then takes the part at φ − ψ; within
+    /// the range nothing is done. Why: within it the spread already
+    /// tolerates the part's azimuth and compensating would only widen the
+    /// envelope, costing sensitivity where the φ grid is coarse; outside,
+    /// the whole ψ measured better than bringing the part only to the edge
+    /// of the range (`docs/inspection.md`). The default of `compare`; the
+    /// golden builder, whose range is the reference alone, treats it as
+    /// [`Self::Registered`].
+    #[default]
+    OutsideGolden,
+    /// By the whole registered rotation: golden situation φ takes the part
+    /// at φ − ψ, the reference's azimuth.
+    Registered,
+    /// Golden situation i takes plane i of the part, whatever its rotation
+    /// (the behaviour before compensation).
+    Off,
+    /// φ − `shift_deg` whatever the registration found: for diagnostics and
+    /// tests (e.g. the wrong sign, −ψ).
+    Fixed(f64),
+}
+
+impl AzimuthCompensation {
+    /// `outside-golden`, `registered`, `off` or `fixed`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::OutsideGolden => "outside-golden",
+            Self::Registered => "registered",
+            Self::Off => "off",
+            Self::Fixed(_) => "fixed",
+        }
+    }
+
+    /// The azimuth shift for a part registered with rotation `rotation_deg`
+    /// against a golden model whose spread covers rotations
+    /// `covered_deg` = [lo, hi]; `None` when compensation is off.
+    pub fn shift_for(&self, rotation_deg: f64, covered_deg: [f64; 2]) -> Option<f64> {
+        let [lo, hi] = covered_deg;
+        match *self {
+            Self::OutsideGolden if (lo..=hi).contains(&rotation_deg) => Some(0.0),
+            Self::OutsideGolden | Self::Registered => Some(rotation_deg),
+            Self::Off => None,
+            Self::Fixed(s) => Some(s),
+        }
+    }
+}
+
+/// What value of the sample a compensated situation is judged by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AzimuthValue {
+    /// The value in the interval between the uncompensated and the
+    /// interpolated value that is closest to the golden mean × gain (the
+    /// default; see [`envelope_value`]).
+    #[default]
+    Envelope,
+    /// The interpolated value alone.
+    Interpolated,
+}
+
+impl AzimuthValue {
+    /// `envelope` or `interpolated`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Envelope => "envelope",
+            Self::Interpolated => "interpolated",
+        }
+    }
+}
+
+/// The sample value a compensated situation is judged by under
+/// [`AzimuthValue::Envelope`]: `target` (golden mean × gain) clamped into
+/// [min(plain, interpolated), max(plain, interpolated)]; NaN when either
+/// value (or the target) is NaN.
+///
+/// Why an interval and not the interpolated value: the interpolation is
+/// only as good as the φ grid resolves the material's response. Where it
+/// does (diffuse, sheen, low θ) the interpolated value is right and the
+/// interval is narrow, |plain − interpolated| ≈ ψ·|∂f/∂φ|. Where it does
+/// not (on the virtual rig brushed steel's highlight at θ ≥ 45° is a few
+/// degrees wide in φ, GGX α = 0.06 along the brushing, against a 15° or 45°
+/// turntable step), blending in a neighbour one step away pulls a bright
+/// highlight into a dark situation, and neither value is the response at
+/// φ − ψ; the plain one is what an uncompensated golden model's spread over
+/// its parts' rotations was built to tolerate. A |z| from the interval is
+/// never larger than the smaller of the two, and a defect, which moves both
+/// values alike, moves the whole interval.
+#[inline]
+pub fn envelope_value(plain: f32, interpolated: f32, target: f32) -> f32 {
+    if (plain + interpolated + target).is_nan() {
+        return f32::NAN;
+    }
+    let (lo, hi) = if plain <= interpolated {
+        (plain, interpolated)
+    } else {
+        (interpolated, plain)
+    };
+    target.max(lo).min(hi)
+}
+
+/// What was done about the azimuth of one part, for `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AzimuthSummary {
+    /// [`AzimuthCompensation::name`].
+    pub mode: &'static str,
+    /// [`AzimuthValue::name`].
+    pub value: &'static str,
+    /// Whether the part's planes were interpolated over φ.
+    pub applied: bool,
+    /// Golden situation φ took the part at sample-frame azimuth φ − this
+    /// (degrees; 0 when not applied).
+    pub shift_deg: f64,
+    /// The rotations of the golden model's parts, [lo, hi] (degrees;
+    /// registered rotation less any compensation each part had).
+    pub golden_rotation_range_deg: [f64; 2],
+    /// The rotations its spread is taken to cover: that range widened by
+    /// `compare::ROTATION_SPAN_MARGIN_DEG` on both sides.
+    pub covered_rotation_range_deg: [f64; 2],
+    /// Largest φ step of the situation grid, wrap included (0 when the table
+    /// is not a grid).
+    pub phi_step_deg: f64,
+    /// Situations whose value is not their own plane alone, of
+    /// `situations`.
+    pub compensated_situations: usize,
+    pub situations: usize,
+    /// Why it was not applied (empty when it was).
+    pub note: String,
+}
+
+/// Weights below this are dropped and the rest renormalized: a plane that
+/// would contribute less than a millionth (a rotation of 1.5e-5° on a 15°
+/// step) is not worth decoding.
+pub const MIN_BLEND_WEIGHT: f64 = 1e-6;
+
+/// How one golden situation is made from planes of the part.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recipe {
+    /// The part planes used, distinct and ascending.
+    planes: Vec<usize>,
+    /// Their weights (one per plane), summing to 1.
+    weights: Vec<f32>,
+}
+
+impl Recipe {
+    /// Plane `plane` alone.
+    pub fn single(plane: usize) -> Self {
+        Self {
+            planes: vec![plane],
+            weights: vec![1.0],
+        }
+    }
+
+    /// The part planes this recipe reads, distinct and ascending.
+    pub fn planes(&self) -> &[usize] {
+        &self.planes
+    }
+
+    /// Their weights, summing to 1.
+    pub fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    /// Whether it is plane `plane` alone.
+    pub fn is_single(&self, plane: usize) -> bool {
+        self.planes == [plane] && self.weights == [1.0]
+    }
+
+    /// The value from `value(k)`, the value of the k-th plane of
+    /// [`Self::planes`]. The one arithmetic of every consumer
+    /// ([`Self::apply`], [`PlaneCache`], [`BlendView`]): both passes of a
+    /// comparison see bit-identical values.
+    #[inline]
+    pub fn value(&self, value: impl Fn(usize) -> f32) -> f32 {
+        match self.weights.as_slice() {
+            [x] if *x == 1.0 => value(0),
+            w => w
+                .iter()
+                .enumerate()
+                .fold(0.0, |acc, (k, &wk)| acc + wk * value(k)),
+        }
+    }
+
+    /// `out[n]` = [`Self::value`] of sample n of `planes` (one slice per
+    /// entry of [`Self::planes`], each at least as long as `out`).
+    pub fn apply(&self, planes: &[&[f32]], out: &mut [f32]) {
+        if let ([p], [w]) = (planes, self.weights.as_slice())
+            && *w == 1.0
+        {
+            out.copy_from_slice(&p[..out.len()]);
+            return;
+        }
+        // Per sample the fold of `value`: 0, then += w·x in order.
+        out.fill(0.0);
+        for (&wk, p) in self.weights.iter().zip(planes) {
+            for (o, &x) in out.iter_mut().zip(p.iter()) {
+                *o += wk * x;
+            }
+        }
+    }
+}
+
+/// Per golden situation, how the part's planes make its value, and the order
+/// to visit the situations in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AzimuthBlend {
+    shift_deg: f64,
+    /// Per situation (plane index).
+    recipes: Vec<Recipe>,
+    order: Vec<usize>,
+    identity: bool,
+}
+
+/// Largest φ step of a grid, the wrap step (last φ → first φ + 360) included.
+pub fn max_phi_step_deg(grid: &Grid) -> f64 {
+    let p = &grid.phis_deg;
+    match p.len() {
+        0 => 0.0,
+        1 => 360.0,
+        n => p
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .fold(p[0] + 360.0 - p[n - 1], f64::max),
+    }
+}
+
+/// The recipe of the situation (θ ring `itheta`, φ column `iphi`) at
+/// sample-frame azimuth φ − `shift_deg`: [`Grid::weights`] on the ring's own
+/// θ, so the two φ neighbours (wrap and uneven steps included).
+fn recipe(grid: &Grid, itheta: usize, iphi: usize, shift_deg: f64) -> Recipe {
+    let own = grid.index(itheta, iphi);
+    let gw = grid.weights(grid.thetas_deg[itheta], grid.phis_deg[iphi] - shift_deg);
+    let mut w: Vec<(usize, f64)> = gw.expand(grid).collect();
+    w.sort_by_key(|&(j, _)| j);
+    let mut merged: Vec<(usize, f64)> = Vec::with_capacity(w.len());
+    for (j, x) in w {
+        match merged.last_mut() {
+            Some((k, acc)) if *k == j => *acc += x,
+            _ => merged.push((j, x)),
+        }
+    }
+    merged.retain(|&(_, x)| x >= MIN_BLEND_WEIGHT);
+    let total: f64 = merged.iter().map(|&(_, x)| x).sum();
+    match merged.as_slice() {
+        // Unreachable for a valid grid (the weights sum to 1); the plane
+        // itself is the safe fallback.
+        [] => Recipe::single(own),
+        _ if total.is_nan() || total <= 0.0 => Recipe::single(own),
+        [(j, _)] => Recipe::single(*j),
+        m => Recipe {
+            planes: m.iter().map(|&(j, _)| j).collect(),
+            weights: m.iter().map(|&(_, x)| (x / total) as f32).collect(),
+        },
+    }
+}
+
+impl AzimuthBlend {
+    /// Plane i for situation i, in plane order: no compensation.
+    pub fn identity(situations: usize) -> Self {
+        Self {
+            shift_deg: 0.0,
+            recipes: (0..situations).map(Recipe::single).collect(),
+            order: (0..situations).collect(),
+            identity: true,
+        }
+    }
+
+    /// The recipes that give golden situation (θ_i, φ_i) from a part whose
+    /// situations are `table`, at sample-frame azimuth φ_i − `shift_deg`
+    /// along the θ ring of situation i. `None` when the table is not a grid
+    /// or has a single φ: there is nothing to interpolate along.
+    pub fn new(table: &SituationTable, shift_deg: f64) -> Option<Self> {
+        let grid = table.grid()?;
+        if grid.n_phi() < 2 || !shift_deg.is_finite() {
+            return None;
+        }
+        let n_theta = grid.n_theta();
+        let recipes: Vec<Recipe> = (0..grid.len())
+            .map(|i| recipe(grid, i % n_theta, i / n_theta, shift_deg))
+            .collect();
+        // Ring by ring, φ ascending: consecutive situations share planes.
+        let order = (0..n_theta)
+            .flat_map(|it| (0..grid.n_phi()).map(move |ip| grid.index(it, ip)))
+            .collect();
+        let identity = recipes.iter().enumerate().all(|(i, r)| r.is_single(i));
+        Some(Self {
+            shift_deg,
+            recipes,
+            order,
+            identity,
+        })
+    }
+
+    /// The azimuth shift (0 for [`Self::identity`]).
+    pub fn shift_deg(&self) -> f64 {
+        self.shift_deg
+    }
+
+    /// The recipe of golden situation `situation` (plane 0 alone when out
+    /// of range).
+    pub fn recipe(&self, situation: usize) -> &Recipe {
+        static FALLBACK: std::sync::OnceLock<Recipe> = std::sync::OnceLock::new();
+        self.recipes
+            .get(situation)
+            .unwrap_or_else(|| FALLBACK.get_or_init(|| Recipe::single(0)))
+    }
+
+    /// Every situation once, ring by ring with φ ascending (plane order for
+    /// [`Self::identity`]): visited in this order, neighbouring situations
+    /// share planes and a [`PlaneCache`] decodes each plane about once.
+    pub fn order(&self) -> &[usize] {
+        &self.order
+    }
+
+    /// Whether every situation takes its own plane alone.
+    pub fn is_identity(&self) -> bool {
+        self.identity
+    }
+
+    /// Situations whose recipe is not their own plane alone.
+    pub fn compensated(&self) -> usize {
+        self.recipes
+            .iter()
+            .enumerate()
+            .filter(|(i, r)| !r.is_single(*i))
+            .count()
+    }
+
+    /// Number of situations.
+    pub fn len(&self) -> usize {
+        self.recipes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.recipes.is_empty()
+    }
+}
+
+/// Apply `recipe` into `out`, decoding its planes with `decode(plane,
+/// buffer)` into `scratch` (grown as needed). No cache: what the golden
+/// builder uses, where a cache per part would hold planes per part and
+/// worker.
+pub fn blend_decoded<E>(
+    recipe: &Recipe,
+    out: &mut [f32],
+    scratch: &mut Vec<Vec<f32>>,
+    mut decode: impl FnMut(usize, &mut [f32]) -> Result<(), E>,
+) -> Result<(), E> {
+    let planes = recipe.planes();
+    if let [j] = planes
+        && recipe.is_single(*j)
+    {
+        return decode(*j, out);
+    }
+    if scratch.len() < planes.len() {
+        scratch.resize_with(planes.len(), Vec::new);
+    }
+    for (buf, &j) in scratch.iter_mut().zip(planes) {
+        buf.resize(out.len(), 0.0);
+        decode(j, buf)?;
+    }
+    let views: Vec<&[f32]> = scratch[..planes.len()]
+        .iter()
+        .map(|b| b.as_slice())
+        .collect();
+    recipe.apply(&views, out);
+    Ok(())
+}
+
+/// Decoded planes of one part, most recently used kept: a worker that
+/// visits situations in [`AzimuthBlend::order`] decodes each plane about
+/// once with two planes held.
+#[derive(Debug, Default)]
+pub struct PlaneCache {
+    slots: Vec<CacheSlot>,
+    clock: u64,
+    decoded: u64,
+}
+
+#[derive(Debug)]
+struct CacheSlot {
+    plane: usize,
+    used: u64,
+    data: Vec<f32>,
+}
+
+/// Planes a [`PlaneCache`] holds at least (more when one recipe needs more).
+pub const CACHE_PLANES: usize = 2;
+
+impl PlaneCache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Planes decoded so far.
+    pub fn decoded(&self) -> u64 {
+        self.decoded
+    }
+
+    /// Apply `recipe` into `out`; planes not held are decoded with
+    /// `decode(plane, buffer)` into the least recently used slot that this
+    /// recipe does not need.
+    pub fn blend_into<E>(
+        &mut self,
+        recipe: &Recipe,
+        out: &mut [f32],
+        mut decode: impl FnMut(usize, &mut [f32]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let need = recipe.planes();
+        let cap = CACHE_PLANES.max(need.len());
+        for &j in need {
+            self.clock += 1;
+            if let Some(s) = self.slots.iter_mut().find(|s| s.plane == j) {
+                s.used = self.clock;
+                continue;
+            }
+            let free = if self.slots.len() < cap {
+                None
+            } else {
+                self.slots
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, s)| !need.contains(&s.plane))
+                    .min_by_key(|(_, s)| s.used)
+                    .map(|(n, _)| n)
+            };
+            let n = match free {
+                Some(n) => n,
+                None => {
+                    self.slots.push(CacheSlot {
+                        plane: usize::MAX,
+                        used: 0,
+                        data: Vec::new(),
+                    });
+                    self.slots.len() - 1
+                }
+            };
+            let slot = &mut self.slots[n];
+            slot.data.resize(out.len(), 0.0);
+            // Unusable until the decode succeeded.
+            slot.plane = usize::MAX;
+            decode(j, &mut slot.data)?;
+            slot.plane = j;
+            slot.used = self.clock;
+            self.decoded += 1;
+        }
+        let planes: Vec<&[f32]> = need
+            .iter()
+            .filter_map(|&j| self.slots.iter().find(|s| s.plane == j))
+            .map(|s| s.data.as_slice())
+            .collect();
+        recipe.apply(&planes, out);
+        Ok(())
+    }
+}
+
+/// A recipe over planes of one reader, read sample by sample from the
+/// stored bytes: the values [`PlaneCache::blend_into`] gives, bit for bit.
+pub struct BlendView<'a> {
+    recipe: &'a Recipe,
+    views: Vec<PlaneView<'a>>,
+}
+
+impl<'a> BlendView<'a> {
+    /// The planes of `recipe` (checksums verified).
+    pub fn open(reader: &'a AbtfReader, recipe: &'a Recipe) -> Result<Self, AbtfError> {
+        let views = recipe
+            .planes()
+            .iter()
+            .map(|&j| PlaneView::open(reader, j))
+            .collect::<Result<_, _>>()?;
+        Ok(Self { recipe, views })
+    }
+
+    /// Sample `i` of the recipe (NaN where a value it reads is non-finite).
+    #[inline]
+    pub fn get(&self, i: usize) -> f32 {
+        self.recipe.value(|k| self.views[k].get(i))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -207,6 +723,246 @@ mod tests {
             assert_eq!(bad, vec![0, 0]);
             let reference = crate::golden::registration_image(&r).unwrap();
             assert_eq!(img, reference, "{}", st.name());
+        }
+    }
+
+    /// Weights of `blend` for situation `i` as (plane, weight).
+    fn weights_of(blend: &AzimuthBlend, i: usize) -> Vec<(usize, f32)> {
+        let r = blend.recipe(i);
+        r.planes()
+            .iter()
+            .copied()
+            .zip(r.weights().iter().copied())
+            .collect()
+    }
+
+    fn close(got: &[(usize, f32)], want: &[(usize, f32)], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: got {got:?}, want {want:?}");
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                g.0 == w.0 && (g.1 - w.1).abs() < 1e-6,
+                "{what}: got {got:?}, want {want:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn recipes_take_the_two_phi_neighbours_of_phi_minus_shift() {
+        // 3 θ × 8 φ (45° steps), plane = iphi * 3 + itheta.
+        let phis: Vec<f64> = (0..8).map(|k| 45.0 * k as f64).collect();
+        let table = SituationTable::from_grid(&[10.0, 40.0, 70.0], &phis);
+        let b = AzimuthBlend::new(&table, 4.0).expect("grid");
+        // φ = 90 on ring 1 (plane 7): target 86, between 45 (plane 4) and
+        // 90 (plane 7), 4/45 of the way back.
+        close(
+            &weights_of(&b, 7),
+            &[(4, 4.0 / 45.0), (7, 41.0 / 45.0)],
+            "φ 90",
+        );
+        // φ = 0 wraps: target 356, between 315 (plane 21) and 0 (plane 0).
+        close(
+            &weights_of(&b, 0),
+            &[(0, 41.0 / 45.0), (21, 4.0 / 45.0)],
+            "φ 0",
+        );
+        // A negative shift looks forward, and the last column wraps to 0.
+        let b = AzimuthBlend::new(&table, -9.0).expect("grid");
+        close(&weights_of(&b, 23), &[(2, 0.2), (23, 0.8)], "φ 315, ring 2");
+        for i in 0..table.len() {
+            let sum: f32 = b.recipe(i).weights().iter().sum();
+            assert!((sum - 1.0).abs() < 1e-6, "situation {i}: weights sum {sum}");
+        }
+        assert_eq!(b.compensated(), table.len());
+        assert!(!b.is_identity());
+    }
+
+    #[test]
+    fn uneven_phi_steps_and_whole_steps() {
+        let table = SituationTable::from_grid(&[30.0], &[0.0, 90.0, 180.0, 270.0, 315.0]);
+        let b = AzimuthBlend::new(&table, 10.0).expect("grid");
+        close(
+            &weights_of(&b, 1),
+            &[(0, 10.0 / 90.0), (1, 80.0 / 90.0)],
+            "φ 90",
+        );
+        // φ 0 − 10 = 350 lies in the 45° wrap cell 315 → 360.
+        close(
+            &weights_of(&b, 0),
+            &[(0, 35.0 / 45.0), (4, 10.0 / 45.0)],
+            "φ 0",
+        );
+        // A shift of a whole step takes the neighbour alone.
+        let b = AzimuthBlend::new(&table, 90.0).expect("grid");
+        close(&weights_of(&b, 2), &[(1, 1.0)], "φ 180 − 90");
+        // No shift, or one below what a weight can resolve: every plane alone.
+        for shift in [0.0, 1e-9] {
+            let b = AzimuthBlend::new(&table, shift).expect("grid");
+            assert!(b.is_identity(), "shift {shift}");
+            assert_eq!(b.compensated(), 0);
+        }
+    }
+
+    #[test]
+    fn scattered_tables_and_single_phi_are_not_compensated() {
+        let scattered = SituationTable::new(vec![
+            crate::lighting::Situation::from_angles(30.0, 10.0),
+            crate::lighting::Situation::from_angles(50.0, 200.0),
+            crate::lighting::Situation::from_angles(20.0, 100.0),
+        ]);
+        assert!(AzimuthBlend::new(&scattered, 4.0).is_none());
+        let single = SituationTable::from_grid(&[10.0, 40.0], &[30.0]);
+        assert!(AzimuthBlend::new(&single, 4.0).is_none());
+        let g = SituationTable::from_grid(&[10.0], &[0.0, 120.0, 240.0]);
+        assert!(AzimuthBlend::new(&g, f64::NAN).is_none());
+        let id = AzimuthBlend::identity(5);
+        assert!(id.is_identity());
+        assert_eq!(id.order(), &[0, 1, 2, 3, 4]);
+        assert!(id.recipe(3).is_single(3));
+    }
+
+    #[test]
+    fn the_blend_reads_the_response_at_phi_minus_shift() {
+        // Planes whose value is a smooth function of their azimuth: the
+        // blend for golden φ must give the function at φ − ψ (the sign of
+        // the compensation), exactly for a linear function inside a cell.
+        let phis: Vec<f64> = (0..24).map(|k| 15.0 * k as f64).collect();
+        let table = SituationTable::from_grid(&[20.0, 60.0], &phis);
+        let f = |phi: f64| (phi.to_radians()).cos() * 10.0 + 50.0;
+        let planes: Vec<Vec<f32>> = table
+            .situations()
+            .iter()
+            .map(|s| vec![f(s.phi_deg) as f32; 3])
+            .collect();
+        for shift in [4.0, -4.0, 11.0] {
+            let b = AzimuthBlend::new(&table, shift).expect("grid");
+            let mut cache = PlaneCache::new();
+            let mut out = vec![0f32; 3];
+            for &i in b.order() {
+                cache
+                    .blend_into(b.recipe(i), &mut out, |j, buf: &mut [f32]| {
+                        buf.copy_from_slice(&planes[j]);
+                        Ok::<_, ()>(())
+                    })
+                    .unwrap();
+                let phi = table.situations()[i].phi_deg;
+                let want = f(phi - shift);
+                // Linear interpolation of a cosine over 15°: error
+                // ≤ h²/8 · max|f''| = 0.0086 · 10.
+                assert!(
+                    (f64::from(out[0]) - want).abs() < 0.09,
+                    "shift {shift}, situation {i} (φ {phi}): got {}, want f(φ − ψ) = {want}, f(φ + ψ) = {}",
+                    out[0],
+                    f(phi + shift)
+                );
+            }
+            // Ring by ring with φ ascending, each plane is decoded once,
+            // plus the wrap neighbour once per ring.
+            assert_eq!(
+                cache.decoded(),
+                (table.len() + 2) as u64,
+                "shift {shift}: planes decoded"
+            );
+        }
+    }
+
+    #[test]
+    fn cache_blend_and_point_view_agree_bit_for_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let phis: Vec<f64> = (0..6).map(|k| 60.0 * k as f64).collect();
+        let table = SituationTable::from_grid(&[15.0, 45.0], &phis);
+        let mut h = header(SampleType::F32);
+        h.situations = table.clone();
+        let planes: Vec<Vec<f32>> = (0..table.len())
+            .map(|i| (0..8).map(|k| (i * 7 + k * 13) as f32 * 0.37).collect())
+            .collect();
+        let path = dir.path().join("p.abtf");
+        write_abtf(&path, h, &planes).unwrap();
+        let r = AbtfReader::open(&path).unwrap();
+        let b = AzimuthBlend::new(&table, 17.0).expect("grid");
+        let mut cache = PlaneCache::new();
+        let mut out = vec![0f32; 8];
+        let mut scratch = Vec::new();
+        let mut direct = vec![0f32; 8];
+        for &i in b.order() {
+            let decode = |j: usize, buf: &mut [f32]| {
+                PlaneView::open(&r, j).map(|v| {
+                    v.decode_into(buf);
+                })
+            };
+            cache.blend_into(b.recipe(i), &mut out, decode).unwrap();
+            blend_decoded(b.recipe(i), &mut direct, &mut scratch, decode).unwrap();
+            let view = BlendView::open(&r, b.recipe(i)).unwrap();
+            for k in 0..8 {
+                let v = view.get(k);
+                assert_eq!(
+                    v.to_bits(),
+                    out[k].to_bits(),
+                    "situation {i}, sample {k}: view {v} vs cache {}",
+                    out[k]
+                );
+                assert_eq!(
+                    direct[k].to_bits(),
+                    out[k].to_bits(),
+                    "situation {i}, sample {k}"
+                );
+            }
+        }
+        // A NaN in a plane (the writer stores none; another tool might):
+        // every blend that uses the plane is NaN there, the others are not.
+        let mut cache = PlaneCache::new();
+        for &i in b.order() {
+            cache
+                .blend_into(b.recipe(i), &mut out, |j, buf: &mut [f32]| {
+                    buf.copy_from_slice(&planes[j]);
+                    if j == 5 {
+                        buf[3] = f32::NAN;
+                    }
+                    Ok::<_, ()>(())
+                })
+                .unwrap();
+            let uses = b.recipe(i).planes().contains(&5);
+            assert_eq!(out[3].is_nan(), uses, "situation {i}: NaN propagation");
+            assert!(!out[2].is_nan(), "situation {i}: NaN leaked to sample 2");
+        }
+    }
+
+    #[test]
+    fn shifts_by_mode() {
+        let covered = [-1.0, 3.3];
+        let m = AzimuthCompensation::OutsideGolden;
+        assert_eq!(m.shift_for(0.9, covered), Some(0.0), "within: nothing");
+        assert_eq!(m.shift_for(3.3, covered), Some(0.0), "on the edge: nothing");
+        assert_eq!(m.shift_for(4.1, covered), Some(4.1), "beyond: the whole ψ");
+        assert_eq!(m.shift_for(-2.0, covered), Some(-2.0));
+        assert_eq!(m.shift_for(2.0, [0.0, 0.0]), Some(2.0));
+        assert_eq!(
+            AzimuthCompensation::Registered.shift_for(0.9, covered),
+            Some(0.9)
+        );
+        assert_eq!(AzimuthCompensation::Off.shift_for(9.0, covered), None);
+        assert_eq!(
+            AzimuthCompensation::Fixed(-4.0).shift_for(4.0, covered),
+            Some(-4.0)
+        );
+        assert_eq!(AzimuthCompensation::default(), m);
+    }
+
+    #[test]
+    fn the_envelope_clamps_the_target_into_the_two_values() {
+        assert_eq!(envelope_value(10.0, 14.0, 12.0), 12.0, "inside: the target");
+        assert_eq!(envelope_value(10.0, 14.0, 20.0), 14.0);
+        assert_eq!(envelope_value(14.0, 10.0, 2.0), 10.0);
+        assert_eq!(envelope_value(5.0, 5.0, 9.0), 5.0);
+        assert!(envelope_value(f32::NAN, 1.0, 1.0).is_nan());
+        assert!(envelope_value(1.0, f32::NAN, 1.0).is_nan());
+        assert!(envelope_value(1.0, 2.0, f32::NAN).is_nan());
+        // Never farther from the target than the nearer of the two values.
+        for (a, b, t) in [(1.0f32, 3.0f32, 7.0f32), (9.0, -2.0, 0.5), (4.0, 6.0, -1.0)] {
+            let e = envelope_value(a, b, t);
+            assert!(
+                (e - t).abs() <= (a - t).abs().min((b - t).abs()),
+                "({a}, {b}) target {t}: {e}"
+            );
         }
     }
 }
