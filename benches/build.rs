@@ -24,23 +24,28 @@ fn frame(w: u32, h: u32, channels: u32) -> ImageF32 {
     img
 }
 
-fn back_rotation(c: &mut Criterion) {
-    let mut g = c.benchmark_group("back_rotation_256");
+/// Copy against back-rotation of one `roi`² plane from a `frame`² camera
+/// frame (rotation about the frame centre, R = 37°), mono and RGB.
+fn back_rotation_group(c: &mut Criterion, frame_px: u32, roi_px: u32) {
+    let mut g = c.benchmark_group(format!("back_rotation_{roi_px}"));
     g.measurement_time(Duration::from_secs(3));
-    let roi = [64, 64, 256, 256];
+    let o = (frame_px - roi_px) / 2;
+    let roi = [o, o, roi_px, roi_px];
+    let center = f64::from(frame_px - 1) / 2.0;
+    let pixels = u64::from(roi_px) * u64::from(roi_px);
     for channels in [1u32, 3] {
-        let src = frame(384, 384, channels);
-        let mut out = vec![0.0f32; 256 * 256 * channels as usize];
-        g.throughput(Throughput::Elements(256 * 256));
+        let src = frame(frame_px, frame_px, channels);
+        let mut out = vec![0.0f32; pixels as usize * channels as usize];
+        g.throughput(Throughput::Elements(pixels));
         g.bench_function(BenchmarkId::new("copy", channels), |b| {
             b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
         });
+        let rot = BackRotation {
+            center_px: [center, center],
+            rotary_deg: 37.0,
+            roi_px: roi,
+        };
         for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
-            let rot = BackRotation {
-                center_px: [191.5, 191.5],
-                rotary_deg: 37.0,
-                roi_px: roi,
-            };
             g.bench_function(
                 BenchmarkId::new(format!("{method:?}").to_lowercase(), channels),
                 |b| b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap()),
@@ -50,32 +55,15 @@ fn back_rotation(c: &mut Criterion) {
     g.finish();
 }
 
-/// The same comparison at a larger size (1024² frame, 704² ROI), where the
-/// plane no longer fits in L2 and memory traffic shows.
+/// As in `default.toml`: 384² frame, 256² ROI.
+fn back_rotation(c: &mut Criterion) {
+    back_rotation_group(c, 384, 256);
+}
+
+/// A larger size (1024² frame, 704² ROI), where the plane no longer fits in
+/// L2 and memory traffic shows.
 fn back_rotation_large(c: &mut Criterion) {
-    let mut g = c.benchmark_group("back_rotation_704");
-    g.measurement_time(Duration::from_secs(3));
-    let roi = [160, 160, 704, 704];
-    for channels in [1u32, 3] {
-        let src = frame(1024, 1024, channels);
-        let mut out = vec![0.0f32; 704 * 704 * channels as usize];
-        g.throughput(Throughput::Elements(704 * 704));
-        g.bench_function(BenchmarkId::new("copy", channels), |b| {
-            b.iter(|| crop_copy(black_box(&src), roi, &mut out).unwrap())
-        });
-        for method in [Resample::Nearest, Resample::Bilinear, Resample::Bicubic] {
-            let rot = BackRotation {
-                center_px: [511.5, 511.5],
-                rotary_deg: 37.0,
-                roi_px: roi,
-            };
-            g.bench_function(
-                BenchmarkId::new(format!("{method:?}").to_lowercase(), channels),
-                |b| b.iter(|| back_rotate(black_box(&src), &rot, method, &mut out).unwrap()),
-            );
-        }
-    }
-    g.finish();
+    back_rotation_group(c, 1024, 704);
 }
 
 fn scan_build(c: &mut Criterion) {

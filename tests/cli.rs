@@ -1,7 +1,9 @@
 //! The real binary, driven as the line software would: exit codes, outputs
 //! on disk and error messages naming the culprit.
 
+mod common;
 use abtf_inspect::abtf::AbtfReader;
+use common::check_results;
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -256,31 +258,6 @@ fn bad_input_exits_2_naming_the_culprit() {
         !out.exists(),
         "a failed scan must not leave {}",
         out.display()
-    );
-}
-
-/// The contract checker: the shared one beside the checkout when present,
-/// else the copy kept in `tests/tools/` (same file) so a lone clone tests too.
-fn check_results(dir: &Path, exit_code: i32) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let shared = root.join("../shared/tools/check-results");
-    let tool = if shared.is_file() {
-        shared
-    } else {
-        root.join("tests/tools/check-results")
-    };
-    let o = Command::new("python3")
-        .arg(&tool)
-        .arg(dir)
-        .arg("--exit-code")
-        .arg(exit_code.to_string())
-        .output()
-        .expect("python3 runs check-results");
-    assert!(
-        o.status.success(),
-        "check-results {}:\n{}",
-        dir.display(),
-        text(&o)
     );
 }
 

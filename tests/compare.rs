@@ -5,6 +5,8 @@
 //! (also on synthetic anisotropic parts). Every result folder is checked
 //! with the shared contract checker `check-results`.
 
+mod common;
+
 use abtf_inspect::abtf::{AbtfHeader, AbtfReader, Metadata, SampleType, offsets, write_abtf};
 use abtf_inspect::build::{BuildOptions, build_abtf};
 use abtf_inspect::golden::{GoldenOptions, build_golden};
@@ -116,30 +118,7 @@ fn run(sample: &Path) -> (Result<CompareResult, CompareError>, PathBuf) {
 /// Run the shared contract checker on `dir` with the exit status the CLI
 /// would return for `verdict`.
 fn check_results(dir: &Path, verdict: Verdict) {
-    // The shared checker beside the checkout when present, else the copy
-    // kept in tests/tools/ (same file) so a lone clone tests too.
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let shared = root.join("../shared/tools/check-results");
-    let tool = if shared.is_file() {
-        shared
-    } else {
-        root.join("tests/tools/check-results")
-    };
-    let out = std::process::Command::new("python3")
-        .arg(&tool)
-        .arg(dir)
-        .arg("--exit-code")
-        .arg(verdict.exit_code().to_string())
-        .output()
-        .expect("python3 runs check-results");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "check-results {}: {text}{}",
-        dir.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(text.contains("conforms"), "{text}");
+    common::check_results(dir, i32::from(verdict.exit_code()));
 }
 
 /// Fraction of a defect's pixels that lie on (or within `slack` px of) the
