@@ -9,10 +9,13 @@
 
 pub mod abtf;
 pub mod build;
+pub mod eval;
 pub mod golden;
 pub mod image_buf;
 pub mod inspect;
 pub mod lighting;
 pub mod profile;
+pub mod render;
+pub mod report;
 pub mod resample;
 pub mod rig;

@@ -1,0 +1,1 @@
+//! HTML and CSV defect reports: issue 5. Being written.
