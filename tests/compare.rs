@@ -325,6 +325,72 @@ fn r_part_id(path: &Path) -> String {
 }
 
 #[test]
+fn the_stored_spread_gives_the_same_results_as_computing_it() {
+    // The golden builder stores the spread (spread.abtf); a model without
+    // it (written before it existed) computes the same values per
+    // comparison: every score and defect must be identical.
+    let f = fixture();
+    let copy = f.dir.path().join(unique("golden-without-spread"));
+    std::fs::create_dir(&copy).unwrap();
+    for e in std::fs::read_dir(&f.golden).unwrap() {
+        let e = e.unwrap();
+        if e.file_name() != "spread.abtf" {
+            std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+        }
+    }
+    assert!(
+        f.golden.join("spread.abtf").is_file(),
+        "the builder stores the spread"
+    );
+    let (sample, _) = scan(
+        "spread-check",
+        77,
+        &["scratch:x=60,y=70,length=40,angle=20", "dent:x=90,y=40"],
+    );
+    let opts = CompareOptions::from_profile(&f.profile);
+    let a = compare(
+        &f.golden,
+        &sample,
+        &f.profile,
+        &f.dir.path().join(unique("with")),
+        &opts,
+    )
+    .unwrap();
+    let b = compare(
+        &copy,
+        &sample,
+        &f.profile,
+        &f.dir.path().join(unique("without")),
+        &opts,
+    )
+    .unwrap();
+    assert_eq!(a.verdict, b.verdict);
+    assert_eq!(
+        a.defects.len(),
+        b.defects.len(),
+        "{}\n{}",
+        describe(&a),
+        describe(&b)
+    );
+    assert!(
+        a.anomaly
+            .data
+            .iter()
+            .zip(&b.anomaly.data)
+            .all(|(x, y)| x.to_bits() == y.to_bits()),
+        "anomaly maps differ"
+    );
+    for (x, y) in a.defects.iter().zip(&b.defects) {
+        assert_eq!(x.pixels, y.pixels, "defect {} pixels", x.id);
+        assert_eq!(x.response, y.response, "defect {} angular response", x.id);
+        assert_eq!(x.class, y.class, "defect {} class", x.id);
+    }
+    for (i, (x, y)) in a.situations.iter().zip(&b.situations).enumerate() {
+        assert_eq!(x.score, y.score, "situation {i}");
+    }
+}
+
+#[test]
 fn a_ten_percent_brightness_change_still_passes() {
     let f = fixture();
     for factor in [1.1, 0.9] {
@@ -1072,7 +1138,7 @@ fn matrix_text(m: &[Vec<usize>]) -> String {
 /// The speed measurement: compare of a default-profile part (480
 /// situations, 256² mono f16) against a golden model of three parts, and a
 /// plain streamed pass over the same bytes (decode every plane of the
-/// sample, the golden mean and the golden spread) in the same run. Run with
+/// sample, the golden mean and the golden's stored spread) in the same run. Run with
 /// `cargo test --release --test compare speed -- --ignored --nocapture`
 /// (`SPEED_AZIMUTH=off` or `=interpolated`: without azimuth compensation,
 /// or without its envelope).
@@ -1143,17 +1209,24 @@ fn speed_default_profile() {
             eprintln!("good part {k}: {}", describe(&r));
         }
     }
-    let reader = AbtfReader::open(&sample).unwrap();
-    let spp = reader.samples_per_plane();
+    drop(model);
+    // Fresh readers each round, as compare opens its own: every plane's
+    // checksum is verified once in both.
     let plain = || {
         let t = std::time::Instant::now();
+        let reader = AbtfReader::open(&sample).unwrap();
+        let model = abtf_inspect::golden::GoldenModel::open(&golden).unwrap();
+        let spp = reader.samples_per_plane();
         let checksum: f64 = (0..reader.plane_count())
             .into_par_iter()
             .map_init(
                 || (vec![0f32; spp], vec![0f32; spp], vec![0f32; spp]),
                 |(s, m, sd), i| {
+                    // The bytes compare reads: the sample, the golden mean
+                    // and the stored spread.
                     reader.read_plane_f32(i, s).unwrap();
-                    model.mean_and_spread_plane(i, m, sd).unwrap();
+                    model.mean_plane(i, m).unwrap();
+                    assert!(model.stored_spread_plane(i, sd).unwrap());
                     f64::from(s[i] + m[i] + sd[i])
                 },
             )

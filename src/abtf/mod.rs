@@ -15,4 +15,5 @@ mod writer;
 pub use describe::describe;
 pub use format::*;
 pub use reader::AbtfReader;
+pub(crate) use sample::f16_bytes_to_f32;
 pub use writer::{AbtfWriter, cleanup_temp_files, write_abtf};

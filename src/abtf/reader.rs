@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The bytes behind a reader.
 enum Backing {
@@ -61,6 +62,12 @@ pub struct AbtfReader {
     version: u32,
     header_crc: u32,
     plane_crcs: Vec<u32>,
+    /// Planes whose checksum matched once: the bytes cannot change while
+    /// the reader lives (read-only mapping of a file published by atomic
+    /// rename, or an owned copy), so later reads skip the CRC. A comparison
+    /// reads each sample plane three times (registration image, scoring,
+    /// angular responses).
+    verified: Vec<AtomicBool>,
     backing: Backing,
 }
 
@@ -123,6 +130,11 @@ impl AbtfReader {
             layout: parsed.layout,
             version: parsed.version,
             header_crc: parsed.header_crc,
+            verified: parsed
+                .plane_crcs
+                .iter()
+                .map(|_| AtomicBool::new(false))
+                .collect(),
             plane_crcs: parsed.plane_crcs,
             backing,
         })
@@ -174,6 +186,9 @@ impl AbtfReader {
     /// after verifying its checksum.
     pub fn plane_bytes(&self, index: usize) -> Result<&[u8], AbtfError> {
         let raw = self.plane_raw(index)?;
+        if self.verified[index].load(Ordering::Relaxed) {
+            return Ok(raw);
+        }
         let stored = self.plane_crcs[index];
         let computed = crc32fast::hash(raw);
         if stored != computed {
@@ -184,6 +199,7 @@ impl AbtfReader {
                 computed,
             });
         }
+        self.verified[index].store(true, Ordering::Relaxed);
         Ok(raw)
     }
 

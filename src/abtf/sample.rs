@@ -15,6 +15,7 @@
 
 use super::format::{F16_MAX, SampleType};
 use half::f16;
+use half::slice::HalfFloatSliceExt;
 
 /// Encode `src` (linear values) into `dst` (little-endian stored samples,
 /// `src.len() * sample_type.size_bytes()` bytes). Returns how many
@@ -87,12 +88,12 @@ pub(crate) fn decode_samples(
             }
         }
         SampleType::F16 => {
-            for (d, s) in dst.iter_mut().zip(src.chunks_exact(2)) {
-                let v = f16::from_le_bytes([s[0], s[1]]).to_f32();
-                *d = if v.is_nan() {
+            f16_bytes_to_f32(src, dst);
+            for d in dst.iter_mut() {
+                *d = if d.is_nan() {
                     0.0
                 } else {
-                    v.clamp(-F16_MAX, F16_MAX)
+                    d.clamp(-F16_MAX, F16_MAX)
                 };
             }
         }
@@ -101,6 +102,28 @@ pub(crate) fn decode_samples(
                 *d = finite_f32(f32::from_le_bytes([s[0], s[1], s[2], s[3]]));
             }
         }
+    }
+}
+
+/// Little-endian f16 samples to f32, exactly (every f16 is an f32), eight
+/// at a time with F16C where the CPU has it: `f16::to_f32` per sample costs
+/// a feature check and a call each, and decoding dominates a comparison.
+pub(crate) fn f16_bytes_to_f32(src: &[u8], dst: &mut [f32]) {
+    assert_eq!(src.len(), dst.len() * 2, "f16_bytes_to_f32: source length");
+    if cfg!(target_endian = "little")
+        && let Ok(h) = bytemuck::try_cast_slice::<u8, f16>(src)
+    {
+        h.convert_to_f32_slice(dst);
+        return;
+    }
+    // Unaligned (an owned copy) or big-endian: through a small buffer.
+    let mut buf = [f16::ZERO; 256];
+    for (d, s) in dst.chunks_mut(256).zip(src.chunks(512)) {
+        let b = &mut buf[..d.len()];
+        for (x, c) in b.iter_mut().zip(s.chunks_exact(2)) {
+            *x = f16::from_le_bytes([c[0], c[1]]);
+        }
+        b.convert_to_f32_slice(d);
     }
 }
 
@@ -134,6 +157,26 @@ fn finite_f32(v: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f16_decoding_is_exact_aligned_or_not() {
+        // Every f16 bit pattern, decoded from aligned and unaligned bytes,
+        // against the scalar conversion.
+        let all: Vec<u8> = (0..=u16::MAX).flat_map(|b| b.to_le_bytes()).collect();
+        let mut shifted = vec![0u8];
+        shifted.extend_from_slice(&all);
+        for src in [&all[..], &shifted[1..]] {
+            let mut out = vec![0f32; 65536];
+            f16_bytes_to_f32(src, &mut out);
+            for (b, &got) in out.iter().enumerate() {
+                let want = f16::from_bits(b as u16).to_f32();
+                assert!(
+                    got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                    "f16 bits {b:#06x}: got {got}, want {want}"
+                );
+            }
+        }
+    }
 
     fn round_trip(t: SampleType, scale: f32, src: &[f32]) -> (Vec<f32>, u64) {
         let mut bytes = vec![0u8; src.len() * t.size_bytes()];

@@ -32,13 +32,14 @@
 
 use super::model::{
     COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
-    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE,
+    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
 use super::noise::storage_step_of;
 use super::welford;
 use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::image_buf::ImageF32;
+use crate::inspect::deviation::SpreadModel;
 use crate::inspect::planes::{AzimuthBlend, blend_decoded};
 use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
@@ -372,6 +373,9 @@ struct Work {
     out_mean: Vec<f32>,
     out_lo: Vec<f32>,
     out_m2: Vec<f32>,
+    out_spread: Vec<f32>,
+    /// The spread model's summed-area table.
+    table: Vec<f64>,
 }
 
 impl Work {
@@ -388,6 +392,8 @@ impl Work {
             n: vec![0; pixels],
             out_mean: vec![0.0; spp],
             out_lo: vec![0.0; spp],
+            out_spread: vec![0.0; spp],
+            table: Vec::new(),
             out_m2: vec![0.0; spp],
         }
     }
@@ -679,6 +685,15 @@ pub(crate) fn run(
     let mean_w = AbtfWriter::create(&tmp.path.join(MEAN_FILE), plane_header("mean"))?;
     let lo_w = AbtfWriter::create(&tmp.path.join(MEAN_LO_FILE), plane_header("mean_lo"))?;
     let m2_w = AbtfWriter::create(&tmp.path.join(M2_FILE), plane_header("m2"))?;
+    let spread_w = AbtfWriter::create(&tmp.path.join(SPREAD_FILE), plane_header("spread"))?;
+    // The spread inspection divides by, from the final statistics.
+    let spread_model = SpreadModel::new(
+        &total_count,
+        frame.width,
+        frame.height,
+        frame.channels as usize,
+        info.noise_model,
+    );
 
     let situations = frame.situations.len();
     let planes_done = AtomicUsize::new(0);
@@ -758,6 +773,8 @@ pub(crate) fn run(
             mean_w.write_plane(i, &w.out_mean)?;
             lo_w.write_plane(i, &w.out_lo)?;
             m2_w.write_plane(i, &w.out_m2)?;
+            spread_model.spread_plane(&w.out_mean, &w.out_m2, &mut w.out_spread, &mut w.table);
+            spread_w.write_plane(i, &w.out_spread)?;
             let d = planes_done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(&GoldenProgress::Planes {
                 done: d,
@@ -769,6 +786,7 @@ pub(crate) fn run(
     mean_w.finish()?;
     lo_w.finish()?;
     m2_w.finish()?;
+    spread_w.finish()?;
     let accumulate_seconds = accumulate_start.elapsed().as_secs_f64();
     let json = serde_json::to_vec_pretty(&info)
         .map_err(|e| GoldenError::Options(format!("golden.json cannot be serialized: {e}")))?;

@@ -34,7 +34,7 @@ mod welford;
 pub use builder::registration_image;
 pub use model::{
     COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
-    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE,
+    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
 pub use noise::NoiseModel;
 pub use welford::{RunningStats, sample_variance};

@@ -30,6 +30,12 @@ pub const MEAN_FILE: &str = "mean.abtf";
 pub const MEAN_LO_FILE: &str = "mean_lo.abtf";
 /// Per-situation M2, the sum of squared deviations from the mean (f32 ABTF).
 pub const M2_FILE: &str = "m2.abtf";
+/// Per-situation spread σ that inspection divides by (f32 ABTF, the
+/// parts' situation table): `inspect::deviation::SpreadModel` of the model's
+/// M2, counts and noise model, computed once when the model is written
+/// instead of on every comparison. Derived data: a model without it (written
+/// before it existed) is still valid, and inspection computes σ itself.
+pub const SPREAD_FILE: &str = "spread.abtf";
 /// Per-pixel count of parts that cover the pixel (f32 ABTF, 1 plane, 1 channel).
 pub const COUNT_FILE: &str = "count.abtf";
 /// Registration image of the reference part, the golden frame (f32 ABTF,
@@ -106,6 +112,8 @@ pub struct GoldenModel {
     mean: AbtfReader,
     mean_lo: AbtfReader,
     m2: AbtfReader,
+    /// The stored spread, when the model has one ([`SPREAD_FILE`]).
+    spread: Option<AbtfReader>,
     /// Parts covering each pixel, row-major.
     count: Vec<u32>,
     reference: ImageF32,
@@ -250,11 +258,17 @@ impl GoldenModel {
         let mean = AbtfReader::open(&dir.join(MEAN_FILE))?;
         let mean_lo = AbtfReader::open(&dir.join(MEAN_LO_FILE))?;
         let m2 = AbtfReader::open(&dir.join(M2_FILE))?;
+        let spread_path = dir.join(SPREAD_FILE);
+        let spread = if spread_path.exists() {
+            Some(AbtfReader::open(&spread_path)?)
+        } else {
+            None
+        };
         let count_r = AbtfReader::open(&dir.join(COUNT_FILE))?;
         let reference_r = AbtfReader::open(&dir.join(REFERENCE_FILE))?;
         check_f32(&mean)?;
         let mh = mean.header();
-        for other in [&mean_lo, &m2] {
+        for other in [&mean_lo, &m2].into_iter().chain(spread.as_ref()) {
             check_f32(other)?;
             let oh = other.header();
             if (oh.width, oh.height, oh.channels) != (mh.width, mh.height, mh.channels)
@@ -307,9 +321,31 @@ impl GoldenModel {
             mean,
             mean_lo,
             m2,
+            spread,
             count,
             reference,
         })
+    }
+
+    /// Whether the model stores its spread ([`SPREAD_FILE`]).
+    pub fn has_stored_spread(&self) -> bool {
+        self.spread.is_some()
+    }
+
+    /// The stored spread σ of situation `index`; `Ok(false)` (and `out`
+    /// untouched) when the model has none.
+    pub fn stored_spread_plane(&self, index: usize, out: &mut [f32]) -> Result<bool, GoldenError> {
+        match &self.spread {
+            None => Ok(false),
+            Some(r) => {
+                r.read_plane_f32(index, out)?;
+                Ok(true)
+            }
+        }
+    }
+
+    pub(crate) fn spread_reader(&self) -> Option<&AbtfReader> {
+        self.spread.as_ref()
     }
 
     /// The folder of the model.

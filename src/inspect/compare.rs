@@ -40,11 +40,12 @@ use super::deviation::{
 use super::normalize::estimate_gain;
 use super::output::{self, SummaryContext};
 use super::planes::{
-    AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, BlendView, PlaneCache,
-    PlaneView, Recipe, envelope_value, max_phi_step_deg, registration_image_checked,
+    AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, PlaneCache, PlaneView, Recipe,
+    envelope_value, max_phi_step_deg, registration_image_checked,
 };
 use super::verdict::{self, RuleOutcome, Verdict};
-use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register, warp_rigid_into};
+use super::warp::WarpMap;
+use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register};
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
 use crate::golden::{GoldenError, GoldenModel};
 use crate::image_buf::ImageF32;
@@ -57,6 +58,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+/// Situations per work item of the scoring pass: at least this many, and
+/// about this many items per thread.
+const MIN_CHUNK: usize = 8;
+const CHUNKS_PER_THREAD: usize = 6;
 
 /// θ and φ of two situations are the same within this (degrees).
 pub const ANGLE_TOL_DEG: f64 = 1e-6;
@@ -294,16 +300,17 @@ pub fn compare(
     };
     let low = settings.threshold_low as f32;
     let rank = settings.score_rank as usize;
-    let inside = coverage(width, height, &gfs, method).map_err(|source| CompareError::Warp {
-        sample: sample.to_path_buf(),
-        source,
-    })?;
+    // The warp's taps, once for every plane.
+    let wmap = WarpMap::new(&gfs, width, height, method);
+    let inside = wmap.inside();
     let spread_model = SpreadModel::new(golden.valid_count(), width, height, ch, noise);
     // Chunks of the blend's order (ring by ring, φ ascending), so that a
     // worker's consecutive situations share a sample plane and its cache
-    // decodes each plane about once.
+    // (of warped planes) decodes and warps each plane about once.
+    // Several chunks per thread so that a slow worker (a busy core) does
+    // not hold up the rest; each chunk start costs one extra decode.
     let threads = rayon::current_num_threads().max(1);
-    let chunk = n_sit.div_ceil(threads).max(1);
+    let chunk = n_sit.div_ceil(threads * CHUNKS_PER_THREAD).max(MIN_CHUNK);
     let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = blend
         .order()
         .par_chunks(chunk)
@@ -311,56 +318,58 @@ pub fn compare(
             let mut acc = PixelAccum::new(pixels, rank);
             let mut stats = Vec::with_capacity(situations.len());
             let spp = reader.samples_per_plane();
-            let mut src = ImageF32::new(width, height, ch as u32);
+            let mut decoded = vec![0f32; spp];
             let mut cache = PlaneCache::new();
-            let mut warped = ImageF32::new(0, 0, 0);
+            let mut warped = vec![0f32; spp];
             let mut valid = Vec::new();
-            let mut plain = ImageF32::new(0, 0, 0);
+            let mut plain = vec![0f32; spp];
             let mut valid_plain = Vec::new();
             let mut mean = vec![0f32; spp];
             let mut m2 = vec![0f32; spp];
             let mut spread = vec![0f32; spp];
             let mut scratch = Vec::new();
             let mut sat = Vec::new();
+            // A part plane as the cache holds it: decoded and warped into
+            // the golden frame (a warp is linear: blending warped planes is
+            // warping the blend; the second pass blends in the same order).
+            let mut decode_warp = |j: usize, buf: &mut [f32]| -> Result<(), CompareError> {
+                PlaneView::open(&reader, j)?.decode_into(&mut decoded);
+                wmap.warp_slice(&decoded, ch, buf);
+                Ok(())
+            };
             for &i in situations {
                 if cancelled() {
                     return Err(CompareError::Cancelled);
                 }
                 // The sample at golden situation i: its planes blended at
-                // sample-frame azimuth φ_i − ψ, then warped.
-                let decode = |j: usize, buf: &mut [f32]| {
-                    PlaneView::open(&reader, j).map(|v| {
-                        v.decode_into(buf);
-                    })
-                };
-                let warp_err = |source| CompareError::Warp {
-                    sample: sample.to_path_buf(),
-                    source,
-                };
+                // sample-frame azimuth φ_i − ψ, in the golden frame.
                 let recipe = blend.recipe(i);
-                cache.blend_into(recipe, &mut src.data, decode)?;
+                cache.blend_into(recipe, &mut warped, &mut decode_warp)?;
+                wmap.validity(&warped, ch, &mut valid);
                 let mut st = SituationScore {
                     non_finite_values: bad_per_plane.get(i).copied().unwrap_or(0),
                     ..SituationScore::default()
                 };
-                warp_rigid_into(&src, &gfs, method, &mut warped, &mut valid).map_err(warp_err)?;
                 let two_values = envelope && !recipe.is_single(i);
                 if two_values {
                     // And the plane itself, uncompensated (usually held by
                     // the cache: it is one of the blended planes).
-                    cache.blend_into(&Recipe::single(i), &mut src.data, decode)?;
-                    warp_rigid_into(&src, &gfs, method, &mut plain, &mut valid_plain)
-                        .map_err(warp_err)?;
+                    cache.blend_into(&Recipe::single(i), &mut plain, &mut decode_warp)?;
+                    wmap.validity(&plain, ch, &mut valid_plain);
                 }
                 golden.mean_plane(i, &mut mean)?;
-                golden.m2_plane(i, &mut m2)?;
-                spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                // The spread the golden builder stored, or (an older model)
+                // the same computed here.
+                if !golden.stored_spread_plane(i, &mut spread)? {
+                    golden.m2_plane(i, &mut m2)?;
+                    spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                }
                 // The gain from the interpolated value, also for the
                 // envelope: the uncompensated one is biased by the very
                 // azimuth shift being compensated (with it the synthetic
                 // turned sheen of tests/compare.rs failed, peak score 9.3).
                 let g = estimate_gain(
-                    &warped.data,
+                    &warped,
                     &mean,
                     &valid,
                     ch,
@@ -374,7 +383,7 @@ pub fn compare(
                 if two_values {
                     // The envelope.
                     let gain = g.gain as f32;
-                    for ((w, &p), &m) in warped.data.iter_mut().zip(&plain.data).zip(&mean) {
+                    for ((w, &p), &m) in warped.iter_mut().zip(&plain).zip(&mean) {
                         *w = envelope_value(p, *w, m * gain);
                     }
                     for (v, &vp) in valid.iter_mut().zip(&valid_plain) {
@@ -384,9 +393,9 @@ pub fn compare(
                 if !st.rejected {
                     score_plane(
                         i as u32,
-                        &warped.data,
+                        &warped,
                         &valid,
-                        &inside,
+                        inside,
                         &mean,
                         &spread,
                         ch,
@@ -578,26 +587,6 @@ pub fn compare(
     result.timings.write_s = t.elapsed().as_secs_f64();
     result.timings.total_s = t_start.elapsed().as_secs_f64();
     Ok(result)
-}
-
-/// Golden pixels whose source lies inside the sample (the warp's geometry,
-/// the same for every situation).
-fn coverage(
-    width: u32,
-    height: u32,
-    gfs: &Rigid,
-    method: Resample,
-) -> Result<Vec<bool>, ResampleError> {
-    let ones = ImageF32 {
-        width,
-        height,
-        channels: 1,
-        data: vec![1.0; width as usize * height as usize],
-    };
-    let mut out = ImageF32::new(0, 0, 0);
-    let mut valid = Vec::new();
-    warp_rigid_into(&ones, gfs, method, &mut out, &mut valid)?;
-    Ok(valid)
 }
 
 fn angle_diff_deg(a: f64, b: f64) -> f64 {
@@ -877,26 +866,45 @@ fn angular_responses(
             // The same values as the scoring pass: the blend of sample
             // planes and, for the envelope, the plane itself.
             let recipe = blend.recipe(i);
-            let sv = BlendView::open(reader, recipe)?;
+            let views = recipe
+                .planes()
+                .iter()
+                .map(|&j| PlaneView::open(reader, j))
+                .collect::<Result<Vec<_>, _>>()?;
             let pv = (envelope && !recipe.is_single(i))
                 .then(|| PlaneView::open(reader, i))
                 .transpose()?;
             let mv = PlaneView::open(golden.mean_reader(), i)?;
-            let m2v = PlaneView::open(golden.m2_reader(), i)?;
-            // The M2 summed-area tables: the pooled spread needs whole
-            // windows, and one pass over the plane is cheaper than summing
-            // a window per defect pixel.
+            // The stored spread, or M2 and its summed-area tables (the
+            // pooled spread needs whole windows, and one pass over the plane
+            // is cheaper than summing a window per defect pixel).
+            let sdv = golden
+                .spread_reader()
+                .map(|r| PlaneView::open(r, i))
+                .transpose()?;
+            let m2v = match sdv {
+                Some(_) => None,
+                None => Some(PlaneView::open(golden.m2_reader(), i)?),
+            };
             let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
-            for (k, t) in tables.iter_mut().enumerate() {
-                spread.m2_table(k, |j| m2v.get(j), t);
+            if let Some(m2v) = &m2v {
+                for (k, t) in tables.iter_mut().enumerate() {
+                    spread.m2_table(k, |j| m2v.get(j), t);
+                }
             }
             let (mut s, mut m, mut sd) = ([0f32; 4], [0f32; 4], [0f32; 4]);
             for (acc, pixels) in accs.iter_mut().zip(&geo) {
                 'pixel: for &(p, x, y, d) in pixels {
                     for k in 0..ch {
-                        let Some(v) = pw.sample(x, y, k, ch, |j| sv.get(j)) else {
+                        // Each plane warped, then blended (the first pass's
+                        // order of operations, bit for bit).
+                        if pw.source(x, y).is_none() {
                             continue 'pixel;
-                        };
+                        }
+                        let v = recipe.value(|q| {
+                            pw.sample(x, y, k, ch, |j| views[q].get(j))
+                                .unwrap_or(f32::NAN)
+                        });
                         m[k] = mv.get(p * ch + k);
                         s[k] = match &pv {
                             None => v,
@@ -905,7 +913,13 @@ fn angular_responses(
                                 None => continue 'pixel,
                             },
                         };
-                        sd[k] = spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k]);
+                        sd[k] = match (&sdv, &m2v) {
+                            (Some(v), _) => v.get(p * ch + k),
+                            (None, Some(m2v)) => {
+                                spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
+                            }
+                            (None, None) => continue 'pixel,
+                        };
                     }
                     if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {
                         let zf = f64::from(z);

@@ -518,6 +518,80 @@ fn score_plane_mono(
     let (mut scored, mut sum, mut max) = (0u64, 0f64, stats.max_score);
     let n = valid.len();
     let (warped, mean, spread, inside) = (&warped[..n], &mean[..n], &spread[..n], &inside[..n]);
+    if acc.rank == 2 && acc.pixels() == n {
+        // The common case (score_rank 2), with the accumulator's update
+        // inlined over slices of known length: no bounds checks in the loop.
+        let PixelAccum {
+            top,
+            signed_max,
+            arg_max,
+            sum_abs,
+            scored: n_scored,
+            over_low,
+            ..
+        } = acc;
+        let (top, signed_max, arg_max) =
+            (&mut top[..2 * n], &mut signed_max[..n], &mut arg_max[..n]);
+        let (sum_abs, n_scored, over_low) =
+            (&mut sum_abs[..n], &mut n_scored[..n], &mut over_low[..n]);
+        for p in 0..n {
+            if !inside[p] {
+                outside += 1;
+                continue;
+            }
+            if !valid[p] {
+                non_finite += 1;
+                continue;
+            }
+            let (s, m, sd) = (warped[p], mean[p], spread[p]);
+            if m.is_nan() || m >= lim.saturated {
+                saturated += 1;
+                continue;
+            }
+            if m < lim.dark || sd.is_nan() || sd <= 0.0 {
+                dark += 1;
+                continue;
+            }
+            let z = (s * inv_gain - m) / sd;
+            if s >= lim.saturated && z <= 0.0 {
+                saturated += 1;
+                continue;
+            }
+            let a = z.abs();
+            scored += 1;
+            sum += f64::from(a);
+            max = max.max(a);
+            // PixelAccum::push for rank 2.
+            sum_abs[p] += a;
+            let k = n_scored[p] + 1;
+            n_scored[p] = k;
+            over_low[p] += u32::from(a > low);
+            let (t0, t1) = (top[2 * p], top[2 * p + 1]);
+            if a <= t1 && k > 2 {
+                continue;
+            }
+            if t0 < a {
+                top[2 * p + 1] = t0;
+                top[2 * p] = a;
+                signed_max[p] = z;
+                arg_max[p] = situation;
+            } else {
+                top[2 * p + 1] = a;
+                if arg_max[p] == u32::MAX {
+                    signed_max[p] = z;
+                    arg_max[p] = situation;
+                }
+            }
+        }
+        stats.outside_px += outside;
+        stats.non_finite_px += non_finite;
+        stats.saturated_px += saturated;
+        stats.dark_px += dark;
+        stats.scored_px += scored;
+        stats.sum_score += sum;
+        stats.max_score = max;
+        return;
+    }
     for p in 0..n {
         if !inside[p] {
             outside += 1;
@@ -649,6 +723,46 @@ mod tests {
         saturated: 98.0,
         dark: 0.1,
     };
+
+    #[test]
+    fn the_rank_two_fast_path_equals_push() {
+        // score_plane's inlined rank-2 update against PixelAccum::push,
+        // over several planes with ties, zeros and unscored pixels.
+        let n = 257;
+        let mean: Vec<f32> = (0..n).map(|p| 20.0 + (p % 13) as f32).collect();
+        let spread = vec![1.0f32; n];
+        let inside: Vec<bool> = (0..n).map(|p| p % 17 != 0).collect();
+        let valid: Vec<bool> = (0..n).map(|p| inside[p] && p % 23 != 0).collect();
+        let mut fast = PixelAccum::new(n, 2);
+        let mut slow = PixelAccum::new(n, 2);
+        let mut stats = SituationScore::default();
+        for plane in 0..9u32 {
+            let warped: Vec<f32> = (0..n)
+                .map(|p| {
+                    let h = (p as u32).wrapping_mul(2654435761).wrapping_add(plane * 97) % 11;
+                    mean[p] + h as f32 - 5.0
+                })
+                .collect();
+            score_plane(
+                plane, &warped, &valid, &inside, &mean, &spread, 1, 1.0, &LIM, 2.5, &mut fast,
+                &mut stats,
+            );
+            for p in 0..n {
+                if valid[p] {
+                    let z = pixel_z(&warped[p..=p], &mean[p..=p], &spread[p..=p], 1.0, &LIM);
+                    if let Ok(z) = z {
+                        slow.push(p, z, plane, 2.5);
+                    }
+                }
+            }
+        }
+        assert_eq!(fast.top, slow.top, "top scores");
+        assert_eq!(fast.signed_max, slow.signed_max, "signed maxima");
+        assert_eq!(fast.arg_max, slow.arg_max, "arg max");
+        assert_eq!(fast.sum_abs, slow.sum_abs, "sums");
+        assert_eq!(fast.scored, slow.scored, "counts");
+        assert_eq!(fast.over_low, slow.over_low, "over low");
+    }
 
     #[test]
     fn z_is_signed_and_gain_corrected() {

@@ -20,6 +20,7 @@ pub mod normalize;
 pub mod output;
 pub mod planes;
 pub mod verdict;
+pub mod warp;
 
 pub use compare::{CompareError, CompareOptions, CompareResult, compare};
 pub use defects::{Defect, DefectClass};

@@ -99,11 +99,11 @@ impl<'a> PlaneView<'a> {
                 0
             }
             SampleType::F16 => {
+                crate::abtf::f16_bytes_to_f32(b, out);
                 let mut bad = 0;
-                for (o, s) in out.iter_mut().zip(b.chunks_exact(2)) {
-                    let v = f16::from_le_bytes([s[0], s[1]]).to_f32();
-                    bad += u64::from(!v.is_finite());
-                    *o = finite_or_nan(v);
+                for o in out.iter_mut() {
+                    bad += u64::from(!o.is_finite());
+                    *o = finite_or_nan(*o);
                 }
                 bad
             }
