@@ -368,6 +368,63 @@ pub struct InspectionSettings {
     /// Verdict rules per defect class (`[inspection.max_count_per_class]`);
     /// a class without a limit is bounded only by `max_defect_count`.
     pub max_count_per_class: ClassLimits,
+    /// Which lighting situations a comparison scores (`inspection.situations`):
+    /// all of them (default), an automatic subset of N chosen from the golden
+    /// spread, or a list of plane indices.
+    pub situations: SituationSelection,
+    /// Coarse-to-fine (`inspection.coarse_to_fine`): score an automatic
+    /// quarter of the selected situations everywhere, then the rest only in
+    /// tiles where the first pass saw something.
+    pub coarse_to_fine: bool,
+}
+
+/// Which lighting situations a comparison scores.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum SituationSelection {
+    /// Every situation.
+    #[default]
+    All,
+    /// The N most discriminative situations by the golden spread, spread
+    /// over every θ ring (`"auto:N"`).
+    Auto(usize),
+    /// These plane indices (in the golden's plane order).
+    List(Vec<usize>),
+}
+
+impl SituationSelection {
+    /// `all`, `auto:N` or a comma-separated list of plane indices.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let t = text.trim();
+        if t == "all" {
+            return Ok(Self::All);
+        }
+        if let Some(n) = t.strip_prefix("auto:") {
+            return match n.trim().parse::<usize>() {
+                Ok(n) if n > 0 => Ok(Self::Auto(n)),
+                _ => Err(format!("{text:?}: auto:N needs a count N ≥ 1")),
+            };
+        }
+        let list: Result<Vec<usize>, _> = t.split(',').map(|x| x.trim().parse::<usize>()).collect();
+        match list {
+            Ok(l) if !l.is_empty() => Ok(Self::List(l)),
+            _ => Err(format!(
+                "{text:?}: expected \"all\", \"auto:N\" or a list of plane indices"
+            )),
+        }
+    }
+
+    /// The form [`Self::parse`] reads.
+    pub fn to_spec(&self) -> String {
+        match self {
+            Self::All => "all".into(),
+            Self::Auto(n) => format!("auto:{n}"),
+            Self::List(l) => l
+                .iter()
+                .map(|i| i.to_string())
+                .collect::<Vec<_>>()
+                .join(","),
+        }
+    }
 }
 
 /// Optional per-class defect count limits (`[inspection.max_count_per_class]`).
@@ -617,9 +674,21 @@ struct RawInspection {
     closing_radius_px: Option<i64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     max_invalid_fraction: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    situations: Option<RawSituations>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    coarse_to_fine: Option<bool>,
     // A table: last, TOML writes plain values before sub-tables.
     #[serde(skip_serializing_if = "Option::is_none")]
     max_count_per_class: Option<RawClassLimits>,
+}
+
+/// `inspection.situations`: `"all"`, `"auto:N"` or an array of plane indices.
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(untagged)]
+enum RawSituations {
+    Spec(String),
+    List(Vec<i64>),
 }
 
 #[derive(Debug, Default, Serialize, Deserialize)]
@@ -1026,7 +1095,35 @@ impl Check<'_> {
             coating: class_limit("coating", limits.and_then(|l| l.coating))?,
             unknown: class_limit("unknown", limits.and_then(|l| l.unknown))?,
         };
+        let situations = match &raw.situations {
+            None => SituationSelection::All,
+            Some(RawSituations::Spec(t)) => SituationSelection::parse(t)
+                .ok()
+                .filter(|s| !matches!(s, SituationSelection::List(_)))
+                .ok_or_else(|| {
+                    self.invalid(
+                        "inspection.situations",
+                        format!("{t:?}"),
+                        "must be \"all\", \"auto:N\" (N ≥ 1) or an array of plane indices",
+                    )
+                })?,
+            Some(RawSituations::List(l)) => {
+                let list: Option<Vec<usize>> = l.iter().map(|&i| usize::try_from(i).ok()).collect();
+                match list {
+                    Some(list) if !list.is_empty() => SituationSelection::List(list),
+                    _ => {
+                        return Err(self.invalid(
+                            "inspection.situations",
+                            format!("{l:?}"),
+                            "must be a non-empty array of plane indices ≥ 0",
+                        ));
+                    }
+                }
+            }
+        };
         Ok(InspectionSettings {
+            situations,
+            coarse_to_fine: raw.coarse_to_fine.unwrap_or(false),
             threshold_high,
             threshold_low,
             min_defect_area_mm2: self.non_negative(
@@ -1216,6 +1313,16 @@ impl Profile {
                 dark_sigma: Some(i.dark_sigma),
                 closing_radius_px: Some(i64::from(i.closing_radius_px)),
                 max_invalid_fraction: Some(i.max_invalid_fraction),
+                situations: match &i.situations {
+                    SituationSelection::All => None,
+                    SituationSelection::Auto(_) => {
+                        Some(RawSituations::Spec(i.situations.to_spec()))
+                    }
+                    SituationSelection::List(l) => {
+                        Some(RawSituations::List(l.iter().map(|&x| x as i64).collect()))
+                    }
+                },
+                coarse_to_fine: i.coarse_to_fine.then_some(true),
                 max_count_per_class: (!i.max_count_per_class.is_empty()).then(|| {
                     let l = &i.max_count_per_class;
                     RawClassLimits {

@@ -391,6 +391,97 @@ fn the_stored_spread_gives_the_same_results_as_computing_it() {
 }
 
 #[test]
+fn subsets_and_coarse_to_fine_still_find_the_damage() {
+    use abtf_inspect::profile::SituationSelection;
+    let f = fixture();
+    let (damaged, rig) = scan(
+        "subset-bad",
+        31,
+        &["scratch:x=60,y=64,length=40,angle=25,width=1.5"],
+    );
+    let (good, _) = scan("subset-good", 32, &[]);
+    let truth = rig.truth_mask();
+    let modes: [(&str, Option<SituationSelection>, bool); 4] = [
+        ("full", None, false),
+        ("auto:20", Some(SituationSelection::Auto(20)), false),
+        ("coarse-to-fine", None, true),
+        (
+            "auto:40 + coarse-to-fine",
+            Some(SituationSelection::Auto(40)),
+            true,
+        ),
+    ];
+    for (name, sel, c2f) in modes {
+        let mut opts = CompareOptions::from_profile(&f.profile);
+        opts.situations = sel.clone();
+        opts.coarse_to_fine = Some(c2f);
+        let out = f.dir.path().join(unique("subset"));
+        let r = compare(&f.golden, &damaged, &f.profile, &out, &opts).unwrap();
+        assert_eq!(r.verdict, Verdict::Fail, "{name}: {}", describe(&r));
+        let best = r
+            .defects
+            .iter()
+            .map(|d| overlap(&r, &truth, d.id, 1))
+            .fold(0.0, f64::max);
+        assert!(
+            best > 0.5,
+            "{name}: no defect on the truth\n{}",
+            describe(&r)
+        );
+        check_results(&out, r.verdict);
+        let s = summary(&out);
+        let n = r.situations.len();
+        let sel_n = match &sel {
+            Some(SituationSelection::Auto(k)) => *k,
+            _ => n,
+        };
+        assert_eq!(s["situations"]["coarse_to_fine"], c2f, "{name}");
+        let full = s["situations"]["full"].as_u64().unwrap() as usize;
+        let tiles = s["situations"]["tiles"].as_u64().unwrap() as usize;
+        let skipped = s["situations"]["skipped"].as_u64().unwrap() as usize;
+        assert_eq!(full + tiles, sel_n, "{name}: {}", s["situations"]);
+        assert_eq!(skipped, n - sel_n, "{name}");
+        eprintln!("{name}: {} defects, {}", r.defects.len(), s["situations"]);
+        if c2f {
+            assert!(full < sel_n && tiles > 0, "{name}: {}", s["situations"]);
+            let c = &s["situations"]["coarse"];
+            assert!(c["suspicious_tiles"].as_u64().unwrap() > 0, "{name}: {c}");
+            assert!(
+                c["suspicious_tiles"].as_u64() < c["tiles"].as_u64(),
+                "{name}: every tile suspicious: {c}"
+            );
+        }
+        let passes = s["situation_pass"].as_array().unwrap();
+        assert_eq!(passes.len(), n);
+        let good_out = f.dir.path().join(unique("subset-good"));
+        let rg = compare(&f.golden, &good, &f.profile, &good_out, &opts).unwrap();
+        assert_eq!(
+            rg.verdict,
+            Verdict::Pass,
+            "{name}: good part: {}",
+            describe(&rg)
+        );
+        assert_eq!(rg.unreliable.rejected, 0, "{name}");
+    }
+    // A list naming a plane that does not exist is an error naming it.
+    let mut opts = CompareOptions::from_profile(&f.profile);
+    opts.situations = Some(SituationSelection::List(vec![0, 3, 999]));
+    let err = compare(
+        &f.golden,
+        &good,
+        &f.profile,
+        &f.dir.path().join(unique("bad-list")),
+        &opts,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("inspection.situations") && err.contains("999"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_ten_percent_brightness_change_still_passes() {
     let f = fixture();
     for factor in [1.1, 0.9] {

@@ -35,7 +35,8 @@
 
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
-    PixelAccum, PointWarp, ScoreLimits, SituationScore, SpreadModel, pixel_z, score_plane,
+    PixelAccum, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel, pixel_z,
+    score_plane,
 };
 use super::normalize::estimate_gain;
 use super::output::{self, SummaryContext};
@@ -43,13 +44,14 @@ use super::planes::{
     AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, PlaneCache, PlaneView, Recipe,
     envelope_value, max_phi_step_deg, registration_image_checked,
 };
+use super::select::auto_select;
 use super::verdict::{self, RuleOutcome, Verdict};
 use super::warp::WarpMap;
 use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register};
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
 use crate::golden::{GoldenError, GoldenModel};
 use crate::image_buf::ImageF32;
-use crate::profile::{Profile, Resample};
+use crate::profile::{Profile, Resample, SituationSelection};
 use crate::resample::ResampleError;
 use image::GrayImage;
 use rayon::prelude::*;
@@ -63,6 +65,22 @@ use std::time::Instant;
 /// about this many items per thread.
 const MIN_CHUNK: usize = 8;
 const CHUNKS_PER_THREAD: usize = 6;
+
+/// Coarse-to-fine: the first pass scores this fraction of the selected
+/// situations (at least one per θ ring).
+pub const COARSE_FRACTION: f64 = 0.25;
+/// A tile is suspicious when the first pass's score (the `score_rank`-th
+/// largest |z|, over its situations only) reaches this fraction of
+/// `threshold_high` somewhere in it: a defect needs a seed at
+/// `threshold_high` over all situations, and its fewer coarse situations
+/// show it less. The rank keeps single-situation noise out (the largest |z|
+/// of a good pixel over 20 situations exceeds 3 in one pixel of a few
+/// hundred, which would flag every tile).
+pub const COARSE_FACTOR: f32 = 0.5;
+/// Side of a coarse-to-fine tile, pixels.
+pub const TILE_PX: u32 = 16;
+/// Pixels sampled per situation for the gain in the fine pass.
+const FINE_GAIN_SAMPLES: usize = 4096;
 
 /// θ and φ of two situations are the same within this (degrees).
 pub const ANGLE_TOL_DEG: f64 = 1e-6;
@@ -90,6 +108,11 @@ pub struct CompareOptions {
     /// What value a compensated situation is judged by (default: the
     /// envelope of the uncompensated and the interpolated value).
     pub azimuth_value: AzimuthValue,
+    /// Which situations to score; `None`: the profile's
+    /// `inspection.situations`.
+    pub situations: Option<SituationSelection>,
+    /// Coarse-to-fine; `None`: the profile's `inspection.coarse_to_fine`.
+    pub coarse_to_fine: Option<bool>,
     /// Set it to stop early; the call then fails with
     /// [`CompareError::Cancelled`] and writes nothing.
     pub cancel: Option<Arc<AtomicBool>>,
@@ -180,6 +203,8 @@ pub struct CompareResult {
     pub anomaly_scale: f64,
     /// What was done about the sample's lighting azimuth.
     pub azimuth: AzimuthSummary,
+    /// Which situations were scored, and how.
+    pub selection: SituationsSummary,
     /// Things worth knowing that did not stop the comparison.
     pub warnings: Vec<String>,
     /// Where the results were written.
@@ -224,6 +249,8 @@ pub enum CompareError {
     },
     #[error("{path}: cannot encode image: {message}")]
     Image { path: PathBuf, message: String },
+    #[error("inspection.situations: {0}")]
+    Selection(String),
     #[error("cancelled; nothing was written")]
     Cancelled,
 }
@@ -300,6 +327,30 @@ pub fn compare(
     };
     let low = settings.threshold_low as f32;
     let rank = settings.score_rank as usize;
+    // Which situations, in which pass.
+    let selection = opts
+        .situations
+        .clone()
+        .unwrap_or_else(|| settings.situations.clone());
+    let coarse_to_fine = opts.coarse_to_fine.unwrap_or(settings.coarse_to_fine);
+    let plan = ScorePlan::new(&golden, &selection, coarse_to_fine).map_err(|e| match e {
+        PlanError::Abtf(e) => CompareError::Golden(e.into()),
+        PlanError::Selection(what) => CompareError::Selection(what),
+    })?;
+    let mut pass = vec![ScorePass::Skipped; n_sit];
+    for &i in &plan.full {
+        pass[i] = ScorePass::Full;
+    }
+    for &i in &plan.tiles {
+        pass[i] = ScorePass::Tiles;
+    }
+    let first_order: Vec<usize> = blend
+        .order()
+        .iter()
+        .copied()
+        .filter(|&i| pass[i] == ScorePass::Full)
+        .collect();
+
     // The warp's taps, once for every plane.
     let wmap = WarpMap::new(&gfs, width, height, method);
     let inside = wmap.inside();
@@ -310,9 +361,11 @@ pub fn compare(
     // Several chunks per thread so that a slow worker (a busy core) does
     // not hold up the rest; each chunk start costs one extra decode.
     let threads = rayon::current_num_threads().max(1);
-    let chunk = n_sit.div_ceil(threads * CHUNKS_PER_THREAD).max(MIN_CHUNK);
-    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = blend
-        .order()
+    let chunk = first_order
+        .len()
+        .div_ceil(threads * CHUNKS_PER_THREAD)
+        .max(MIN_CHUNK);
+    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = first_order
         .par_chunks(chunk)
         .map(|situations| {
             let mut acc = PixelAccum::new(pixels, rank);
@@ -411,7 +464,13 @@ pub fn compare(
             Ok((acc, stats))
         })
         .collect::<Result<_, CompareError>>()?;
-    let mut stats = vec![SituationScore::default(); n_sit];
+    let mut stats: Vec<SituationScore> = pass
+        .iter()
+        .map(|&p| SituationScore {
+            pass: p,
+            ..SituationScore::default()
+        })
+        .collect();
     let mut acc: Option<PixelAccum> = None;
     for (a, s) in parts {
         for (i, st) in s {
@@ -422,7 +481,49 @@ pub fn compare(
             Some(x) => x.merge(&a),
         }
     }
-    let acc = acc.unwrap_or_else(|| PixelAccum::new(pixels, rank));
+    let mut acc = acc.unwrap_or_else(|| PixelAccum::new(pixels, rank));
+    // Coarse-to-fine: the other situations only where the first pass saw
+    // something.
+    let mut tiles_summary = None;
+    if !plan.tiles.is_empty() {
+        let t_fine = Instant::now();
+        let coarse_threshold = settings.threshold_high as f32 * COARSE_FACTOR;
+        let suspicious = suspicious_pixels(&acc, width, height, inside, coarse_threshold);
+        let ctx = SparseContext {
+            golden: &golden,
+            reader: &reader,
+            spread: &spread_model,
+            pw: PointWarp::new(&gfs, width, height, method),
+            wmap: &wmap,
+            blend: &blend,
+            envelope,
+            lim: &lim,
+            low,
+            bad_per_plane: &bad_per_plane,
+        };
+        let (fine_acc, fine_stats) =
+            score_sparse(&ctx, &plan.tiles, &suspicious.pixels, rank, &cancelled)?;
+        acc.merge(&fine_acc);
+        for (i, st) in fine_stats {
+            stats[i] = st;
+        }
+        tiles_summary = Some(TilesSummary {
+            tile_px: TILE_PX,
+            tiles: suspicious.tiles,
+            suspicious_tiles: suspicious.flagged,
+            pixels: suspicious.pixels.len() as u64,
+            threshold: f64::from(coarse_threshold),
+            fine_s: t_fine.elapsed().as_secs_f64(),
+        });
+    }
+    let situations_summary = SituationsSummary {
+        selection: selection.to_spec(),
+        coarse_to_fine,
+        full: plan.full.len(),
+        tiles: plan.tiles.len(),
+        skipped: n_sit - plan.full.len() - plan.tiles.len(),
+        coarse: tiles_summary,
+    };
     let scores = acc.scores();
     timings.deviation_s = t.elapsed().as_secs_f64();
 
@@ -565,6 +666,7 @@ pub fn compare(
         mask: seg.mask,
         anomaly_scale: ANOMALY_SCALE,
         azimuth,
+        selection: situations_summary,
         warnings,
         out_dir: out_dir.to_path_buf(),
     };
@@ -587,6 +689,310 @@ pub fn compare(
     result.timings.write_s = t.elapsed().as_secs_f64();
     result.timings.total_s = t_start.elapsed().as_secs_f64();
     Ok(result)
+}
+
+/// Which situations were scored, and how (in `summary.json`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SituationsSummary {
+    /// `all`, `auto:N` or the list of plane indices.
+    pub selection: String,
+    pub coarse_to_fine: bool,
+    /// Situations scored at every pixel.
+    pub full: usize,
+    /// Situations scored only in suspicious tiles (coarse-to-fine).
+    pub tiles: usize,
+    /// Situations not scored.
+    pub skipped: usize,
+    /// The tiles of coarse-to-fine.
+    pub coarse: Option<TilesSummary>,
+}
+
+/// Coarse-to-fine's tiles.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TilesSummary {
+    pub tile_px: u32,
+    pub tiles: usize,
+    pub suspicious_tiles: usize,
+    /// Pixels of the suspicious tiles (inside the sample).
+    pub pixels: u64,
+    /// The first pass's score that makes a tile suspicious.
+    pub threshold: f64,
+    pub fine_s: f64,
+}
+
+/// Situations of each pass, plane indices in ascending order.
+struct ScorePlan {
+    full: Vec<usize>,
+    tiles: Vec<usize>,
+}
+
+enum PlanError {
+    Abtf(AbtfError),
+    Selection(String),
+}
+
+impl ScorePlan {
+    fn new(
+        golden: &GoldenModel,
+        selection: &SituationSelection,
+        coarse_to_fine: bool,
+    ) -> Result<Self, PlanError> {
+        let n = golden.situation_count();
+        let all: Vec<usize> = (0..n).collect();
+        let selected = match selection {
+            SituationSelection::All => all,
+            SituationSelection::Auto(k) => {
+                auto_select(golden, *k, &all).map_err(PlanError::Abtf)?
+            }
+            SituationSelection::List(list) => {
+                if let Some(&bad) = list.iter().find(|&&i| i >= n) {
+                    return Err(PlanError::Selection(format!(
+                        "plane {bad} does not exist (the golden model has {n} situations, 0..={})",
+                        n.saturating_sub(1)
+                    )));
+                }
+                let mut l = list.clone();
+                l.sort_unstable();
+                l.dedup();
+                l
+            }
+        };
+        if !coarse_to_fine {
+            return Ok(Self {
+                full: selected,
+                tiles: Vec::new(),
+            });
+        }
+        let k = ((selected.len() as f64 * COARSE_FRACTION).ceil() as usize).max(1);
+        let full = auto_select(golden, k, &selected).map_err(PlanError::Abtf)?;
+        let tiles = selected
+            .iter()
+            .copied()
+            .filter(|i| full.binary_search(i).is_err())
+            .collect();
+        Ok(Self { full, tiles })
+    }
+}
+
+/// The pixels of the tiles where the first pass's score reaches
+/// `threshold`, with one tile of margin (a defect at a tile border), inside
+/// the sample only.
+struct Suspicious {
+    tiles: usize,
+    flagged: usize,
+    pixels: Vec<u32>,
+}
+
+fn suspicious_pixels(
+    acc: &PixelAccum,
+    width: u32,
+    height: u32,
+    inside: &[bool],
+    threshold: f32,
+) -> Suspicious {
+    let (w, h, t) = (width as usize, height as usize, TILE_PX as usize);
+    let (tw, th) = (w.div_ceil(t), h.div_ceil(t));
+    let scores = acc.scores();
+    let mut hot = vec![false; tw * th];
+    for (p, &a) in scores.iter().enumerate() {
+        if a >= threshold {
+            hot[(p / w / t) * tw + (p % w) / t] = true;
+        }
+    }
+    let mut flagged = vec![false; tw * th];
+    for ty in 0..th {
+        for tx in 0..tw {
+            if hot[ty * tw + tx] {
+                for y in ty.saturating_sub(1)..(ty + 2).min(th) {
+                    for x in tx.saturating_sub(1)..(tx + 2).min(tw) {
+                        flagged[y * tw + x] = true;
+                    }
+                }
+            }
+        }
+    }
+    let pixels = (0..w * h)
+        .filter(|&p| inside[p] && flagged[(p / w / t) * tw + (p % w) / t])
+        .map(|p| p as u32)
+        .collect();
+    Suspicious {
+        tiles: tw * th,
+        flagged: flagged.iter().filter(|&&f| f).count(),
+        pixels,
+    }
+}
+
+/// What the fine pass reads.
+struct SparseContext<'a> {
+    golden: &'a GoldenModel,
+    reader: &'a AbtfReader,
+    spread: &'a SpreadModel,
+    pw: PointWarp,
+    wmap: &'a WarpMap,
+    blend: &'a AzimuthBlend,
+    envelope: bool,
+    lim: &'a ScoreLimits,
+    low: f32,
+    bad_per_plane: &'a [u64],
+}
+
+/// Score `situations` at `pixels` only (the fine pass of coarse-to-fine):
+/// the first pass's arithmetic per pixel, read sample by sample from the
+/// stored bytes, with each situation's gain estimated from a sparse sample
+/// of its inside pixels.
+fn score_sparse(
+    ctx: &SparseContext<'_>,
+    situations: &[usize],
+    pixels: &[u32],
+    rank: usize,
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(PixelAccum, Vec<(usize, SituationScore)>), CompareError> {
+    let g = ctx.golden;
+    let h = g.header();
+    let (w, ch) = (h.width as usize, h.channels as usize);
+    let n_px = w * h.height as usize;
+    // Gain sample positions: inside pixels on a stride.
+    let inside: Vec<u32> = (0..n_px as u32)
+        .filter(|&p| ctx.wmap.inside()[p as usize])
+        .collect();
+    let stride = inside.len().div_ceil(FINE_GAIN_SAMPLES).max(1);
+    let gain_px: Vec<u32> = inside.iter().copied().step_by(stride).collect();
+    let threads = rayon::current_num_threads().max(1);
+    let chunk = situations
+        .len()
+        .div_ceil(threads * CHUNKS_PER_THREAD)
+        .max(1);
+    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = situations
+        .par_chunks(chunk)
+        .map(|chunk| {
+            let mut acc = PixelAccum::new(n_px, rank);
+            let mut out = Vec::with_capacity(chunk.len());
+            let (mut gs, mut gm, mut gv, mut scratch) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
+            for &i in chunk {
+                if cancelled() {
+                    return Err(CompareError::Cancelled);
+                }
+                let recipe = ctx.blend.recipe(i);
+                let views = recipe
+                    .planes()
+                    .iter()
+                    .map(|&j| PlaneView::open(ctx.reader, j))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let pv = (ctx.envelope && !recipe.is_single(i))
+                    .then(|| PlaneView::open(ctx.reader, i))
+                    .transpose()?;
+                let mv = PlaneView::open(g.mean_reader(), i)?;
+                let sdv = g
+                    .spread_reader()
+                    .map(|r| PlaneView::open(r, i))
+                    .transpose()?;
+                let m2v = match sdv {
+                    Some(_) => None,
+                    None => Some(PlaneView::open(g.m2_reader(), i)?),
+                };
+                if let Some(m2v) = &m2v {
+                    for (k, t) in tables.iter_mut().enumerate() {
+                        ctx.spread.m2_table(k, |j| m2v.get(j), t);
+                    }
+                }
+                // The interpolated value of channel k at golden pixel (x, y).
+                let interp = |x: usize, y: usize, k: usize| {
+                    recipe.value(|q| {
+                        ctx.pw
+                            .sample(x, y, k, ch, |j| views[q].get(j))
+                            .unwrap_or(f32::NAN)
+                    })
+                };
+                // The gain, from the sampled pixels.
+                gs.clear();
+                gm.clear();
+                gv.clear();
+                for &p in &gain_px {
+                    let (x, y) = (p as usize % w, p as usize / w);
+                    let mut ok = true;
+                    for k in 0..ch {
+                        let v = interp(x, y, k);
+                        ok &= v.is_finite();
+                        gs.push(v);
+                        gm.push(mv.get(p as usize * ch + k));
+                    }
+                    gv.push(ok);
+                }
+                let ge = estimate_gain(
+                    &gs,
+                    &gm,
+                    &gv,
+                    ch,
+                    ctx.lim.dark,
+                    ctx.lim.saturated,
+                    &mut scratch,
+                );
+                let mut st = SituationScore {
+                    gain: ge.gain,
+                    gain_samples: ge.samples,
+                    rejected: !(ge.gain >= 1.0 / MAX_GAIN_FACTOR && ge.gain <= MAX_GAIN_FACTOR),
+                    non_finite_values: ctx.bad_per_plane.get(i).copied().unwrap_or(0),
+                    pass: ScorePass::Tiles,
+                    ..SituationScore::default()
+                };
+                if !st.rejected {
+                    let (gain, inv_gain) = (ge.gain as f32, (1.0 / ge.gain) as f32);
+                    let (mut s, mut m, mut sd) = (
+                        [0f32; MAX_CHANNELS as usize],
+                        [0f32; MAX_CHANNELS as usize],
+                        [0f32; MAX_CHANNELS as usize],
+                    );
+                    'pixel: for &p in pixels {
+                        let p = p as usize;
+                        let (x, y) = (p % w, p / w);
+                        for k in 0..ch {
+                            let v = interp(x, y, k);
+                            m[k] = mv.get(p * ch + k);
+                            s[k] = match &pv {
+                                None => v,
+                                Some(pv) => match ctx.pw.sample(x, y, k, ch, |j| pv.get(j)) {
+                                    Some(plain) => envelope_value(plain, v, m[k] * gain),
+                                    None => f32::NAN,
+                                },
+                            };
+                            sd[k] = match (&sdv, &m2v) {
+                                (Some(v), _) => v.get(p * ch + k),
+                                (None, Some(m2v)) => {
+                                    ctx.spread
+                                        .spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
+                                }
+                                (None, None) => continue 'pixel,
+                            };
+                        }
+                        match pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, ctx.lim) {
+                            Ok(z) => {
+                                let a = z.abs();
+                                st.scored_px += 1;
+                                st.sum_score += f64::from(a);
+                                st.max_score = st.max_score.max(a);
+                                acc.push(p, z, i as u32, ctx.low);
+                            }
+                            Err(super::deviation::Unscored::NonFinite) => st.non_finite_px += 1,
+                            Err(super::deviation::Unscored::Saturated) => st.saturated_px += 1,
+                            Err(super::deviation::Unscored::Dark) => st.dark_px += 1,
+                            Err(super::deviation::Unscored::Outside) => st.outside_px += 1,
+                        }
+                    }
+                }
+                out.push((i, st));
+            }
+            Ok((acc, out))
+        })
+        .collect::<Result<_, CompareError>>()?;
+    let mut acc = PixelAccum::new(n_px, rank);
+    let mut stats = Vec::new();
+    for (a, s) in parts {
+        acc.merge(&a);
+        stats.extend(s);
+    }
+    Ok((acc, stats))
 }
 
 fn angle_diff_deg(a: f64, b: f64) -> f64 {
@@ -858,7 +1264,10 @@ fn angular_responses(
         .into_par_iter()
         .map(|i| {
             let mut accs = vec![RespAcc::default(); regions.len()];
-            if stats.get(i).is_none_or(|s| s.rejected) {
+            if stats
+                .get(i)
+                .is_none_or(|s| s.rejected || s.pass == ScorePass::Skipped)
+            {
                 return Ok(accs);
             }
             let inv_gain = (1.0 / stats[i].gain) as f32;
@@ -978,9 +1387,15 @@ fn unreliable_counts(
     pixels: usize,
     ch: usize,
 ) -> Unreliable {
+    // Skipped situations (not in the selected subset) were never looked at:
+    // they count neither as scored nor as invalid.
+    let looked_at = situations
+        .iter()
+        .filter(|s| s.score.pass != ScorePass::Skipped)
+        .count();
     let mut u = Unreliable {
-        total: (pixels * situations.len()) as u64,
-        sample_values: (pixels * ch * situations.len()) as u64,
+        total: (pixels * looked_at) as u64,
+        sample_values: (pixels * ch * looked_at) as u64,
         ..Unreliable::default()
     };
     // Every value of a rejected situation is invalid; elsewhere the
@@ -988,6 +1403,9 @@ fn unreliable_counts(
     let mut invalid_values = 0u64;
     for (i, s) in situations.iter().enumerate() {
         let c = &s.score;
+        if c.pass == ScorePass::Skipped {
+            continue;
+        }
         u.scored += c.scored_px;
         u.outside += c.outside_px;
         u.non_finite += c.non_finite_px;

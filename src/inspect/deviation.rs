@@ -286,6 +286,21 @@ pub struct SituationScore {
     pub non_finite_values: u64,
     /// Defect pixels whose |z| exceeds the low threshold here (second pass).
     pub defect_px: u64,
+    /// How the situation was scored.
+    pub pass: ScorePass,
+}
+
+/// How a situation was scored (`inspection.situations`, `coarse_to_fine`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScorePass {
+    /// Every pixel (the default; the coarse pass of coarse-to-fine).
+    #[default]
+    Full,
+    /// Only the pixels of suspicious tiles (the fine pass).
+    Tiles,
+    /// Not scored: not in the selected subset.
+    Skipped,
 }
 
 impl SituationScore {

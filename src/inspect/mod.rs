@@ -19,6 +19,7 @@ pub mod deviation;
 pub mod normalize;
 pub mod output;
 pub mod planes;
+pub mod select;
 pub mod verdict;
 pub mod warp;
 

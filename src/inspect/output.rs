@@ -324,6 +324,8 @@ fn summary_json(
         "anomaly_scale": r.anomaly_scale,
         "azimuth_compensation_deg": r.azimuth.shift_deg,
         "azimuth_compensation": r.azimuth,
+        "situations": r.selection,
+        "situation_pass": r.situations.iter().map(|s| s.score.pass).collect::<Vec<_>>(),
         "anomaly": {
             "score": "per pixel, the score_rank-th largest |z| over the lighting situations; z = (sample / gain - golden mean) / golden spread",
             "score_rank": i.score_rank,
