@@ -116,6 +116,8 @@ enum Command {
         #[arg(long)]
         no_verify: bool,
     },
+    /// Relight an ABTF (or a compare folder's views) offscreen.
+    Render(abtf_inspect::render::cli::RenderArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -284,6 +286,10 @@ fn run(cli: Cli) -> Result<Outcome> {
         Command::Info { file, no_verify } => {
             let reader = AbtfReader::open(&file)?;
             print!("{}", abtf::describe(&reader, !no_verify));
+            Ok(Outcome::Ok)
+        }
+        Command::Render(args) => {
+            abtf_inspect::render::cli::run(&args)?;
             Ok(Outcome::Ok)
         }
     }
