@@ -4,7 +4,7 @@ use abtf_inspect::abtf::{self, AbtfReader, SampleType};
 use abtf_inspect::build::{BuildOptions, BuildReport, build_abtf};
 use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
 use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
-use abtf_inspect::profile::{Profile, Resample};
+use abtf_inspect::profile::{Profile, Resample, SituationSelection};
 use abtf_inspect::rig::FrameSource;
 use abtf_inspect::rig::folder::{FolderRig, TeeSource};
 use abtf_inspect::rig::sim::{DefectSpec, SimRig};
@@ -108,6 +108,16 @@ enum Command {
         /// Inspection profile (default: the profile named in the sample).
         #[arg(long)]
         profile: Option<String>,
+        /// Situations to score: all, auto:N (N chosen from the golden
+        /// spread) or plane indices i,j,k (default: the profile's
+        /// inspection.situations).
+        #[arg(long)]
+        situations: Option<String>,
+        /// Coarse-to-fine: score a quarter of the situations everywhere,
+        /// the rest only in suspicious tiles (default: the profile's
+        /// inspection.coarse_to_fine).
+        #[arg(long)]
+        coarse_to_fine: bool,
     },
     /// Header, situations, size and checksums of an ABTF file.
     Info {
@@ -272,11 +282,20 @@ fn run(cli: Cli) -> Result<Outcome> {
             sample,
             out,
             profile,
+            situations,
+            coarse_to_fine,
         } => {
-            let profile = match profile {
+            let mut profile = match profile {
                 Some(p) => load_profile(&p)?,
                 None => profile_of(&sample)?,
             };
+            if let Some(spec) = situations {
+                profile.inspection.situations = SituationSelection::parse(&spec)
+                    .map_err(|e| anyhow::anyhow!("--situations {e}"))?;
+            }
+            if coarse_to_fine {
+                profile.inspection.coarse_to_fine = true;
+            }
             let result = compare_part(&golden, &sample, &profile, &out)?;
             Ok(match result.verdict {
                 Verdict::Pass => Outcome::Ok,
