@@ -119,6 +119,10 @@ enum Command {
         #[arg(long)]
         coarse_to_fine: bool,
     },
+    /// Accuracy benchmark on the virtual rig: multi-light against two single-image baselines.
+    Eval(abtf_inspect::eval::EvalArgs),
+    /// Write the HTML + CSV report of a compare results folder.
+    Report(abtf_inspect::report::ReportArgs),
     /// Header, situations, size and checksums of an ABTF file.
     Info {
         file: PathBuf,
@@ -301,6 +305,14 @@ fn run(cli: Cli) -> Result<Outcome> {
                 Verdict::Pass => Outcome::Ok,
                 Verdict::Fail => Outcome::Fail,
             })
+        }
+        Command::Eval(args) => {
+            abtf_inspect::eval::run(&args)?;
+            Ok(Outcome::Ok)
+        }
+        Command::Report(args) => {
+            abtf_inspect::report::run_cli(&args)?;
+            Ok(Outcome::Ok)
         }
         Command::Info { file, no_verify } => {
             let reader = AbtfReader::open(&file)?;
