@@ -482,6 +482,73 @@ fn subsets_and_coarse_to_fine_still_find_the_damage() {
 }
 
 #[test]
+fn a_large_coating_fault_on_brushed_steel_fails_instead_of_not_registering() {
+    // A fault covering a good part of the view changes the registration
+    // image there; the acceptance test must judge the rest (a trimmed
+    // correlation), while a different part still does not register.
+    let mut profile = quick();
+    profile.name = "quick-brushed".into();
+    profile.sim.material = "brushed-steel".into();
+    let dir = tempfile::tempdir().unwrap();
+    let parts: Vec<PathBuf> = (0..3)
+        .map(|k| {
+            scan_with(
+                dir.path(),
+                &profile,
+                &format!("g{k}"),
+                500 + k,
+                &[],
+                SampleType::F16,
+            )
+            .0
+        })
+        .collect();
+    let golden = dir.path().join("golden");
+    let mut go = GoldenOptions::from_profile(&profile);
+    go.register = CompareOptions::from_profile(&profile).register;
+    build_golden(&parts, &golden, &go).unwrap();
+    let opts = CompareOptions::from_profile(&profile);
+    for (k, spec) in [
+        "coating:x=64,y=64,radius=20,strength=1",
+        "coating:x=50,y=70,length=40,width=30,strength=0.9",
+        "coating:x=80,y=50,radius=16,strength=0.7",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let (sample, _) = scan_with(
+            dir.path(),
+            &profile,
+            &format!("bad{k}"),
+            600 + k as u64,
+            &[spec],
+            SampleType::F16,
+        );
+        let out = dir.path().join(format!("out{k}"));
+        let r = compare(&golden, &sample, &profile, &out, &opts)
+            .unwrap_or_else(|e| panic!("{spec}: {e}"));
+        assert_eq!(r.verdict, Verdict::Fail, "{spec}: {}", describe(&r));
+        eprintln!(
+            "{spec}: ncc {:.3}, trimmed {:.3}, {:?}",
+            r.registration.ncc, r.registration.trimmed_ncc, r.registration.golden_from_sample
+        );
+    }
+    // Another material entirely is still not registered.
+    let mut other = quick();
+    other.sim.material = "woven-textile".into();
+    let (wrong, _) = scan_with(dir.path(), &other, "wrong", 700, &[], SampleType::F16);
+    let e = compare(
+        &golden,
+        &wrong,
+        &profile,
+        &dir.path().join("wrong-out"),
+        &opts,
+    )
+    .unwrap_err();
+    assert!(matches!(e, CompareError::Registration { .. }), "{e}");
+}
+
+#[test]
 fn a_ten_percent_brightness_change_still_passes() {
     let f = fixture();
     for factor in [1.1, 0.9] {

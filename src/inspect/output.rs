@@ -316,6 +316,7 @@ fn summary_json(
             "rotation_deg": reg.golden_from_sample.rotation_deg,
             "residual": reg.residual,
             "ncc": reg.ncc,
+            "trimmed_ncc": if reg.trimmed_ncc.is_finite() { Some(reg.trimmed_ncc) } else { None },
             "overlap_fraction": reg.overlap_fraction,
             "conditioning": reg.conditioning,
             "iterations": reg.iterations,

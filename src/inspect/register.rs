@@ -337,6 +337,10 @@ pub struct RegistrationResult {
     /// Normalized cross-correlation of the aligned intensities over the
     /// overlap (plain, unweighted; a defect lowers it slightly).
     pub ncc: f64,
+    /// The same over the [`TRIM_KEEP`] of the overlap that agrees best with
+    /// a linear fit (a defect's pixels are left out): what acceptance
+    /// checks against `min_ncc` (with the plain one; the larger counts).
+    pub trimmed_ncc: f64,
     /// Gauss–Newton iterations over all levels and candidates.
     pub iterations: u32,
     /// Fraction of golden pixels that see a valid sample pixel after alignment.
@@ -519,7 +523,15 @@ pub fn register(
             Ok(out) => {
                 iterations += out.iterations;
                 let map = LevelMap::new(&sfg, c_full, top_scale);
-                let (ncc, _) = ncc_eval(&gp[top], &top_samp, &map);
+                // Judged like the final acceptance: a large defect must not
+                // make the wrong candidate look better.
+                let (plain, _) = ncc_eval(&gp[top], &top_samp, &map);
+                let trimmed = trimmed_ncc(&gp[top], &top_samp, &map, TRIM_KEEP);
+                let ncc = if trimmed.is_nan() {
+                    plain
+                } else {
+                    plain.max(trimmed)
+                };
                 if best.is_none_or(|(b, _)| ncc > b) {
                     best = Some((ncc, sfg));
                 }
@@ -591,12 +603,34 @@ pub fn register(
         return Err(RegisterError::Diverged { level: 0 });
     }
     let s_int = Sampler::new(&s0);
-    let (ncc, n) = ncc_eval(&g0, &s_int, &LevelMap::new(&sfg, c_full, 1.0));
+    let final_map = LevelMap::new(&sfg, c_full, 1.0);
+    let (ncc, n) = ncc_eval(&g0, &s_int, &final_map);
     let overlap_fraction = n as f64 / g0.v.len() as f64;
-    if ncc.is_nan() || ncc < opts.min_ncc {
+    // Accept on the trimmed correlation: a large defect (a coating fault
+    // over a quarter of the view) must fail inspection, not registration,
+    // while a wrong part or an empty turntable correlates nowhere.
+    let trimmed = trimmed_ncc(&g0, &s_int, &final_map, TRIM_KEEP);
+    let accept = if trimmed.is_nan() {
+        ncc
+    } else {
+        ncc.max(trimmed)
+    };
+    if accept.is_nan() || accept < opts.min_ncc {
         return Err(RegisterError::LowCorrelation {
-            ncc: if ncc.is_finite() { ncc } else { 0.0 },
+            ncc: if accept.is_finite() { accept } else { 0.0 },
             min_ncc: opts.min_ncc,
+        });
+    }
+    // Degenerate first: a texture along one direction slides anywhere
+    // along it, and saying so is more useful than where it slid to.
+    if conditioning.is_nan() || conditioning < opts.min_conditioning {
+        return Err(RegisterError::Degenerate {
+            ratio: if conditioning.is_finite() {
+                conditioning
+            } else {
+                0.0
+            },
+            min: opts.min_conditioning,
         });
     }
     if golden_from_sample.dx_px.abs() > opts.max_shift_px
@@ -617,20 +651,11 @@ pub fn register(
             min: opts.min_overlap,
         });
     }
-    if conditioning.is_nan() || conditioning < opts.min_conditioning {
-        return Err(RegisterError::Degenerate {
-            ratio: if conditioning.is_finite() {
-                conditioning
-            } else {
-                0.0
-            },
-            min: opts.min_conditioning,
-        });
-    }
     Ok(RegistrationResult {
         golden_from_sample,
         residual: (2.0 * (1.0 - ncc)).max(0.0).sqrt(),
         ncc,
+        trimmed_ncc: trimmed,
         iterations,
         overlap_fraction,
         conditioning,
@@ -1089,6 +1114,60 @@ where
         }
     }
     (acc.ncc(), acc.n)
+}
+
+/// Fraction of the overlap the trimmed correlation keeps.
+pub const TRIM_KEEP: f64 = 0.6;
+
+/// NCC over the `keep` fraction of the overlap whose residuals from the
+/// least-squares fit `s ≈ a·t + b` are smallest. Selecting by residual only
+/// raises the correlation of images that are related: for unrelated ones
+/// the fit is flat (a ≈ 0) and the kept pixels are those where the sample is
+/// near its mean, which says nothing about the template. NaN when fewer
+/// than two pixels overlap.
+fn trimmed_ncc(tmpl: &Plane, samp: &Sampler<'_>, map: &LevelMap, keep: f64) -> f64 {
+    let mut pairs: Vec<(f32, f32)> = Vec::with_capacity(tmpl.v.len());
+    for y in 0..tmpl.h {
+        let [x0, y0] = map.row_start(y as f64);
+        let row = y * tmpl.w;
+        for x in 0..tmpl.w {
+            if !tmpl.ok[row + x] {
+                continue;
+            }
+            let t = x as f64;
+            if let Some(s) = samp.at(x0 + t * map.cos, y0 - t * map.sin) {
+                pairs.push((tmpl.v[row + x], s));
+            }
+        }
+    }
+    if pairs.len() < 2 {
+        return f64::NAN;
+    }
+    let mut all = NccAcc::default();
+    for &(t, s) in &pairs {
+        all.add(f64::from(t), f64::from(s));
+    }
+    let n = all.n as f64;
+    let vt = all.stt - all.st * all.st / n;
+    if !(vt > 0.0) {
+        return f64::NAN;
+    }
+    let a = (all.sts - all.st * all.ss / n) / vt;
+    let b = (all.ss - a * all.st) / n;
+    let mut res: Vec<f32> = pairs
+        .iter()
+        .map(|&(t, s)| (f64::from(s) - a * f64::from(t) - b).abs() as f32)
+        .collect();
+    let k = ((pairs.len() as f64 * keep).ceil() as usize).clamp(2, pairs.len());
+    let (_, &mut cut, _) = res.select_nth_unstable_by(k - 1, f32::total_cmp);
+    let mut kept = NccAcc::default();
+    for &(t, s) in &pairs {
+        let r = (f64::from(s) - a * f64::from(t) - b).abs() as f32;
+        if r <= cut && kept.n < k {
+            kept.add(f64::from(t), f64::from(s));
+        }
+    }
+    kept.ncc()
 }
 
 #[derive(Default)]
