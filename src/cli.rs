@@ -564,18 +564,37 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
             &path,
         )?;
         print_build(&r);
-        let result = compare_part(
-            &golden,
-            &path,
-            &profile,
-            &dir.join(format!("compare-{part}")),
+        let compare_dir = dir.join(format!("compare-{part}"));
+        let result = compare_part(&golden, &path, &profile, &compare_dir)?;
+        // The operator's report of it (and the batch index beside it).
+        let report = abtf_inspect::report::write_report(
+            &compare_dir,
+            Some(&dir.join("reports").join(part)),
+            &abtf_inspect::report::ReportOptions::default(),
         )?;
-        verdicts.push((part, result.verdict));
+        for w in &report.warnings {
+            eprintln!("warning: report of {part}: {w}");
+        }
+        println!(
+            "  report: {} ({:.1} MB, {:.2} s)",
+            report.index_html.display(),
+            report.bytes as f64 / 1e6,
+            report.timings.total_s
+        );
+        verdicts.push((part, result.verdict, report.index_html));
     }
     println!();
-    for (part, v) in &verdicts {
-        println!("{part}: {}", v.name().to_uppercase());
+    for (part, v, html) in &verdicts {
+        println!(
+            "{part}: {}  report {}",
+            v.name().to_uppercase(),
+            html.display()
+        );
     }
     println!("results in {}", dir.display());
+    println!(
+        "all reports: {}",
+        dir.join("reports").join("index.html").display()
+    );
     Ok(Outcome::Ok)
 }
