@@ -1423,3 +1423,181 @@ fn speed_default_profile() {
         best_compare / best_plain
     );
 }
+
+/// The skip table (issue 3 item 9): run time against detection error for
+/// full, situation subsets and coarse-to-fine, side by side on the same
+/// parts. `cargo test --release --test compare skip_table -- --ignored
+/// --nocapture` (`SKIP_PROFILE=quick` for a smaller run).
+#[test]
+#[ignore = "measurement: scans default-profile parts (release build recommended)"]
+fn skip_table() {
+    use abtf_inspect::profile::SituationSelection;
+    let name = std::env::var("SKIP_PROFILE").unwrap_or_else(|_| "default".into());
+    let profile = Profile::builtin(&name).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let parts: Vec<PathBuf> = (0..4)
+        .map(|k| {
+            scan_with(
+                dir.path(),
+                &profile,
+                &format!("g{k}"),
+                100 + k,
+                &[],
+                profile.acquisition.sample_type,
+            )
+            .0
+        })
+        .collect();
+    let golden = dir.path().join("golden");
+    let mut go = GoldenOptions::from_profile(&profile);
+    go.register = CompareOptions::from_profile(&profile).register;
+    build_golden(&parts, &golden, &go).unwrap();
+    let side = profile.rig.roi.width.min(profile.rig.roi.height) as f64;
+    let s = |f: f64| (f * side) as i64;
+    let specs = [
+        format!(
+            "scratch:x={},y={},length={},angle=30,width=1.5",
+            s(0.45),
+            s(0.4),
+            s(0.25)
+        ),
+        format!(
+            "scratch:x={},y={},length={},angle=100,width=1",
+            s(0.6),
+            s(0.6),
+            s(0.2)
+        ),
+        format!("dent:x={},y={}", s(0.35), s(0.65)),
+        format!("dent:x={},y={},radius=4", s(0.65), s(0.35)),
+        format!("stain:x={},y={},strength=0.2", s(0.5), s(0.5)),
+        format!("stain:x={},y={},radius=6,strength=0.3", s(0.3), s(0.3)),
+        format!("coating:x={},y={},strength=0.6", s(0.6), s(0.45)),
+        format!("coating:x={},y={},radius=8,strength=0.5", s(0.4), s(0.6)),
+    ];
+    let damaged: Vec<(PathBuf, image::GrayImage)> = specs
+        .iter()
+        .enumerate()
+        .map(|(k, spec)| {
+            let (p, rig) = scan_with(
+                dir.path(),
+                &profile,
+                &format!("d{k}"),
+                300 + k as u64,
+                &[spec.as_str()],
+                profile.acquisition.sample_type,
+            );
+            (p, rig.truth_mask())
+        })
+        .collect();
+    let good: Vec<PathBuf> = (0..4)
+        .map(|k| {
+            scan_with(
+                dir.path(),
+                &profile,
+                &format!("ok{k}"),
+                400 + k,
+                &[],
+                profile.acquisition.sample_type,
+            )
+            .0
+        })
+        .collect();
+    let n = abtf_inspect::golden::GoldenModel::open(&golden)
+        .unwrap()
+        .situation_count();
+    let modes: Vec<(String, SituationSelection, bool)> = vec![
+        ("full".into(), SituationSelection::All, false),
+        (
+            format!("auto:{}", n / 2),
+            SituationSelection::Auto(n / 2),
+            false,
+        ),
+        (
+            format!("auto:{}", n / 4),
+            SituationSelection::Auto(n / 4),
+            false,
+        ),
+        (
+            format!("auto:{}", n / 8),
+            SituationSelection::Auto(n / 8),
+            false,
+        ),
+        ("coarse-to-fine".into(), SituationSelection::All, true),
+        (
+            format!("auto:{} + coarse-to-fine", n / 2),
+            SituationSelection::Auto(n / 2),
+            true,
+        ),
+    ];
+    eprintln!(
+        "| mode | situations scored | median compare s | recall | false defects / good part | false rejects | pixel AUROC |"
+    );
+    eprintln!("|---|---|---|---|---|---|---|");
+    for (label, sel, c2f) in modes {
+        let mut opts = CompareOptions::from_profile(&profile);
+        opts.situations = Some(sel);
+        opts.coarse_to_fine = Some(c2f);
+        let mut times = Vec::new();
+        let (mut found, mut pos, mut neg) = (0, Vec::new(), Vec::new());
+        let mut scored = 0;
+        for (k, (p, truth)) in damaged.iter().enumerate() {
+            let t = std::time::Instant::now();
+            let r = compare(
+                &golden,
+                p,
+                &profile,
+                &dir.path().join(unique("skip")),
+                &opts,
+            )
+            .unwrap();
+            times.push(t.elapsed().as_secs_f64());
+            scored = r.selection.full + r.selection.tiles;
+            if r.defects.iter().any(|d| overlap(&r, truth, d.id, 1) > 0.3) {
+                found += 1;
+            } else {
+                eprintln!("  {label}: missed {}", specs[k]);
+            }
+            let wd = r.anomaly.width as usize;
+            let c = Rigid::image_center(r.anomaly.width, r.anomaly.height);
+            let sfg = r.registration.golden_from_sample.inverse();
+            for (i, &a) in r.anomaly.data.iter().enumerate() {
+                let q = sfg.apply(c, [(i % wd) as f64, (i / wd) as f64]);
+                let (x, y) = (q[0].round(), q[1].round());
+                let on = x >= 0.0
+                    && y >= 0.0
+                    && (x as u32) < truth.width()
+                    && (y as u32) < truth.height()
+                    && truth.get_pixel(x as u32, y as u32)[0] == 255;
+                if on { pos.push(a) } else { neg.push(a) }
+            }
+        }
+        let (mut false_defects, mut rejects) = (0, 0);
+        for p in &good {
+            let t = std::time::Instant::now();
+            let r = compare(
+                &golden,
+                p,
+                &profile,
+                &dir.path().join(unique("skip")),
+                &opts,
+            )
+            .unwrap();
+            times.push(t.elapsed().as_secs_f64());
+            false_defects += r.defects.len();
+            rejects += usize::from(r.verdict == Verdict::Fail);
+            neg.extend_from_slice(&r.anomaly.data);
+        }
+        times.sort_by(f64::total_cmp);
+        let auc = abtf_inspect::eval::metrics::auroc(&pos, &neg).unwrap_or(f64::NAN);
+        eprintln!(
+            "| {label} | {scored} of {n} | {:.3} | {}/{} | {:.2} | {}/{} | {:.4} |",
+            times[times.len() / 2],
+            found,
+            damaged.len(),
+            false_defects as f64 / good.len() as f64,
+            rejects,
+            good.len(),
+            auc
+        );
+    }
+}

@@ -77,6 +77,9 @@ pub const COARSE_FRACTION: f64 = 0.25;
 /// of a good pixel over 20 situations exceeds 3 in one pixel of a few
 /// hundred, which would flag every tile).
 pub const COARSE_FACTOR: f32 = 0.5;
+/// A tile is suspicious only with at least this fraction of the minimum
+/// defect area (and at least 2 pixels) over the threshold.
+pub const COARSE_MIN_AREA_FRACTION: f64 = 0.25;
 /// Side of a coarse-to-fine tile, pixels.
 pub const TILE_PX: u32 = 16;
 /// Pixels sampled per situation for the gain in the fine pass.
@@ -488,12 +491,20 @@ pub fn compare(
     if !plan.tiles.is_empty() {
         let t_fine = Instant::now();
         let coarse_threshold = settings.threshold_high as f32 * COARSE_FACTOR;
-        let suspicious = suspicious_pixels(&acc, width, height, inside, coarse_threshold);
+        // A defect is a region: a lone pixel over the threshold (noise, a
+        // highlight edge) does not make its tile suspicious.
+        let px_area = gh.mm_per_px * gh.mm_per_px;
+        let min_hot = if px_area > 0.0 {
+            ((settings.min_defect_area_mm2 / px_area * COARSE_MIN_AREA_FRACTION).ceil() as usize)
+                .max(2)
+        } else {
+            2
+        };
+        let suspicious = suspicious_pixels(&acc, width, height, inside, coarse_threshold, min_hot);
         let ctx = SparseContext {
             golden: &golden,
             reader: &reader,
             spread: &spread_model,
-            pw: PointWarp::new(&gfs, width, height, method),
             wmap: &wmap,
             blend: &blend,
             envelope,
@@ -789,16 +800,18 @@ fn suspicious_pixels(
     height: u32,
     inside: &[bool],
     threshold: f32,
+    min_hot: usize,
 ) -> Suspicious {
     let (w, h, t) = (width as usize, height as usize, TILE_PX as usize);
     let (tw, th) = (w.div_ceil(t), h.div_ceil(t));
     let scores = acc.scores();
-    let mut hot = vec![false; tw * th];
+    let mut count = vec![0usize; tw * th];
     for (p, &a) in scores.iter().enumerate() {
         if a >= threshold {
-            hot[(p / w / t) * tw + (p % w) / t] = true;
+            count[(p / w / t) * tw + (p % w) / t] += 1;
         }
     }
+    let hot: Vec<bool> = count.iter().map(|&c| c >= min_hot).collect();
     let mut flagged = vec![false; tw * th];
     for ty in 0..th {
         for tx in 0..tw {
@@ -827,13 +840,52 @@ struct SparseContext<'a> {
     golden: &'a GoldenModel,
     reader: &'a AbtfReader,
     spread: &'a SpreadModel,
-    pw: PointWarp,
     wmap: &'a WarpMap,
     blend: &'a AzimuthBlend,
     envelope: bool,
     lim: &'a ScoreLimits,
     low: f32,
     bad_per_plane: &'a [u64],
+}
+
+/// A few decoded sample planes, the oldest replaced first.
+#[derive(Default)]
+struct DecodedPlanes {
+    slots: Vec<(usize, Vec<f32>)>,
+    next: usize,
+}
+
+impl DecodedPlanes {
+    /// Slots kept: a recipe reads up to two planes, plus the plane itself.
+    const SLOTS: usize = 4;
+
+    /// Make sure plane `j` is held (decoded from `reader`).
+    fn get(&mut self, reader: &AbtfReader, j: usize, spp: usize) -> Result<(), AbtfError> {
+        if self.slots.iter().any(|(k, _)| *k == j) {
+            return Ok(());
+        }
+        let n = if self.slots.len() < Self::SLOTS {
+            self.slots.push((usize::MAX, vec![0.0; spp]));
+            self.slots.len() - 1
+        } else {
+            let n = self.next;
+            self.next = (self.next + 1) % Self::SLOTS;
+            n
+        };
+        let slot = &mut self.slots[n];
+        slot.0 = usize::MAX;
+        PlaneView::open(reader, j)?.decode_into(&mut slot.1);
+        slot.0 = j;
+        Ok(())
+    }
+
+    /// Plane `j`, which [`Self::get`] made sure of (empty otherwise).
+    fn plane(&self, j: usize) -> &[f32] {
+        self.slots
+            .iter()
+            .find(|(k, _)| *k == j)
+            .map_or(&[][..], |(_, d)| d.as_slice())
+    }
 }
 
 /// Score `situations` at `pixels` only (the fine pass of coarse-to-fine):
@@ -851,6 +903,19 @@ fn score_sparse(
     let h = g.header();
     let (w, ch) = (h.width as usize, h.channels as usize);
     let n_px = w * h.height as usize;
+    let spp = n_px * ch;
+    // In the blend's order, so that a worker's consecutive situations share
+    // decoded planes.
+    let mut situations = situations.to_vec();
+    let rank_of: Vec<usize> = {
+        let mut r = vec![0; ctx.blend.len()];
+        for (k, &i) in ctx.blend.order().iter().enumerate() {
+            r[i] = k;
+        }
+        r
+    };
+    situations.sort_by_key(|&i| rank_of.get(i).copied().unwrap_or(usize::MAX));
+    let situations = &situations[..];
     // Gain sample positions: inside pixels on a stride.
     let inside: Vec<u32> = (0..n_px as u32)
         .filter(|&p| ctx.wmap.inside()[p as usize])
@@ -870,19 +935,21 @@ fn score_sparse(
             let (mut gs, mut gm, mut gv, mut scratch) =
                 (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
+            let mut decoded = DecodedPlanes::default();
             for &i in chunk {
                 if cancelled() {
                     return Err(CompareError::Cancelled);
                 }
                 let recipe = ctx.blend.recipe(i);
-                let views = recipe
-                    .planes()
-                    .iter()
-                    .map(|&j| PlaneView::open(ctx.reader, j))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let pv = (ctx.envelope && !recipe.is_single(i))
-                    .then(|| PlaneView::open(ctx.reader, i))
-                    .transpose()?;
+                // Whole sample planes are decoded (cheap, vectorized) and
+                // sampled through the warp's taps at the few pixels needed.
+                let two_values = ctx.envelope && !recipe.is_single(i);
+                for &j in recipe.planes().iter().chain(two_values.then_some(&i)) {
+                    decoded.get(ctx.reader, j, spp)?;
+                }
+                let views: Vec<&[f32]> =
+                    recipe.planes().iter().map(|&j| decoded.plane(j)).collect();
+                let pv: Option<&[f32]> = two_values.then(|| decoded.plane(i));
                 let mv = PlaneView::open(g.mean_reader(), i)?;
                 let sdv = g
                     .spread_reader()
@@ -897,23 +964,18 @@ fn score_sparse(
                         ctx.spread.m2_table(k, |j| m2v.get(j), t);
                     }
                 }
-                // The interpolated value of channel k at golden pixel (x, y).
-                let interp = |x: usize, y: usize, k: usize| {
-                    recipe.value(|q| {
-                        ctx.pw
-                            .sample(x, y, k, ch, |j| views[q].get(j))
-                            .unwrap_or(f32::NAN)
-                    })
-                };
+                // The interpolated value of channel k at golden pixel p:
+                // each plane warped, then blended, as in the first pass.
+                let interp =
+                    |p: usize, k: usize| recipe.value(|q| ctx.wmap.sample_at(views[q], ch, p, k));
                 // The gain, from the sampled pixels.
                 gs.clear();
                 gm.clear();
                 gv.clear();
                 for &p in &gain_px {
-                    let (x, y) = (p as usize % w, p as usize / w);
                     let mut ok = true;
                     for k in 0..ch {
-                        let v = interp(x, y, k);
+                        let v = interp(p as usize, k);
                         ok &= v.is_finite();
                         gs.push(v);
                         gm.push(mv.get(p as usize * ch + k));
@@ -946,16 +1008,14 @@ fn score_sparse(
                     );
                     'pixel: for &p in pixels {
                         let p = p as usize;
-                        let (x, y) = (p % w, p / w);
                         for k in 0..ch {
-                            let v = interp(x, y, k);
+                            let v = interp(p, k);
                             m[k] = mv.get(p * ch + k);
-                            s[k] = match &pv {
+                            s[k] = match pv {
                                 None => v,
-                                Some(pv) => match ctx.pw.sample(x, y, k, ch, |j| pv.get(j)) {
-                                    Some(plain) => envelope_value(plain, v, m[k] * gain),
-                                    None => f32::NAN,
-                                },
+                                Some(pv) => {
+                                    envelope_value(ctx.wmap.sample_at(pv, ch, p, k), v, m[k] * gain)
+                                }
                             };
                             sd[k] = match (&sdv, &m2v) {
                                 (Some(v), _) => v.get(p * ch + k),

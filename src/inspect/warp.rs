@@ -217,6 +217,45 @@ impl WarpMap {
         }
     }
 
+    /// Channel `k` of golden pixel `p` warped from `src` (interleaved,
+    /// `channels` per pixel), the value [`Self::warp_slice`] computes; NaN
+    /// outside the sample or where it is not finite. An empty or short
+    /// `src` gives NaN.
+    #[inline]
+    pub fn sample_at(&self, src: &[f32], channels: usize, p: usize, k: usize) -> f32 {
+        if !self.inside.get(p).copied().unwrap_or(false) || src.len() < self.inside.len() * channels
+        {
+            return f32::NAN;
+        }
+        let ch = channels;
+        let v = match &self.taps {
+            Taps::Nearest(idx) => src[idx[p] as usize * ch + k],
+            Taps::Bilinear(taps) => {
+                let t = &taps[p];
+                let (sa, sb, sc, sd) = (
+                    src[t.a as usize * ch + k],
+                    src[t.b as usize * ch + k],
+                    src[t.c as usize * ch + k],
+                    src[t.d as usize * ch + k],
+                );
+                let top = sa + t.tx * (sb - sa);
+                let bottom = sc + t.tx * (sd - sc);
+                top + t.ty * (bottom - top)
+            }
+            Taps::Bicubic(taps) => {
+                let t = &taps[p];
+                let mut o = 0.0;
+                for (&r, &wr) in t.rows.iter().zip(&t.wy) {
+                    for (&c, &wc) in t.cols.iter().zip(&t.wx) {
+                        o += wr * wc * src[(r + c) as usize * ch + k];
+                    }
+                }
+                o
+            }
+        };
+        if v.is_finite() { v } else { f32::NAN }
+    }
+
     fn warp_ch<const C: usize>(&self, src: &[f32], channels: usize, out: &mut [f32]) -> usize {
         let ch = if C == 0 { channels } else { C };
         let mut count = 0;
@@ -333,6 +372,18 @@ mod tests {
                     let mut got = Vec::new();
                     let n_got = map.warp_into(&img.data, ch as usize, &mut got);
                     assert_eq!(n_got, n_want, "{method:?} {ch} ch {t:?}: valid count");
+                    for p in 0..(w * h) as usize {
+                        let c = ch as usize;
+                        let px = &got[p * c..(p + 1) * c];
+                        for (k, &g) in px.iter().enumerate() {
+                            let s = map.sample_at(&img.data, c, p, k);
+                            // sample_at is per channel: where another channel
+                            // is not finite the pixel is NaN in warp_slice.
+                            if px.iter().all(|v| v.is_finite()) {
+                                assert_eq!(s.to_bits(), g.to_bits(), "{method:?} pixel {p} ch {k}");
+                            }
+                        }
+                    }
                     for (i, (&g, &e)) in got.iter().zip(&want.data).enumerate() {
                         assert!(
                             g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()),
