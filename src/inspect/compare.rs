@@ -80,6 +80,10 @@ pub const COARSE_FACTOR: f32 = 0.5;
 /// A tile is suspicious only with at least this fraction of the minimum
 /// defect area (and at least 2 pixels) over the threshold.
 pub const COARSE_MIN_AREA_FRACTION: f64 = 0.25;
+/// Golden pixels whose source lies within this of the sample's edge are not
+/// scored (see `WarpMap::with_margin`; measured: brushed-steel good parts
+/// turned 3-5° drew false lines along it, peak z 7-13).
+pub const EDGE_MARGIN_PX: f64 = 3.0;
 /// Side of a coarse-to-fine tile, pixels.
 pub const TILE_PX: u32 = 16;
 /// Pixels sampled per situation for the gain in the fine pass.
@@ -355,7 +359,7 @@ pub fn compare(
         .collect();
 
     // The warp's taps, once for every plane.
-    let wmap = WarpMap::new(&gfs, width, height, method);
+    let wmap = WarpMap::with_margin(&gfs, width, height, method, EDGE_MARGIN_PX);
     let inside = wmap.inside();
     let spread_model = SpreadModel::new(golden.valid_count(), width, height, ch, noise);
     // Chunks of the blend's order (ring by ring, φ ascending), so that a

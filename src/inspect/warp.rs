@@ -66,11 +66,36 @@ pub struct WarpMap {
 impl WarpMap {
     /// The warp of `golden_from_sample` with `method`.
     pub fn new(golden_from_sample: &Rigid, width: u32, height: u32, method: Resample) -> Self {
+        Self::with_margin(golden_from_sample, width, height, method, 0.0)
+    }
+
+    /// [`Self::new`], with golden pixels within `margin_px` of the golden
+    /// frame's edge, or whose source lies within it of the sample's edge,
+    /// counted as outside: the outermost pixels of an ABTF are the least
+    /// reliable (resampled at the edge of the camera image by the
+    /// back-rotation, then by the registration warp, and covered by fewer
+    /// golden parts), and scored they draw thin false lines along the edges.
+    pub fn with_margin(
+        golden_from_sample: &Rigid,
+        width: u32,
+        height: u32,
+        method: Resample,
+        margin_px: f64,
+    ) -> Self {
         let (w, h) = (width as usize, height as usize);
         let n = w * h;
         let pw = PointWarp::new(golden_from_sample, width, height, method);
         let mut inside = vec![false; n];
-        let positions: Vec<Option<(f64, f64)>> = (0..n).map(|p| pw.source(p % w, p / w)).collect();
+        let (xmax, ymax) = (f64::from(width) - 1.0, f64::from(height) - 1.0);
+        let m = margin_px.max(0.0);
+        let within = |x: f64, y: f64| x >= m && y >= m && x <= xmax - m && y <= ymax - m;
+        let positions: Vec<Option<(f64, f64)>> = (0..n)
+            .map(|p| {
+                let (gx, gy) = ((p % w) as f64, (p / w) as f64);
+                pw.source(p % w, p / w)
+                    .filter(|&(x, y)| m == 0.0 || (within(x, y) && within(gx, gy)))
+            })
+            .collect();
         for (ok, pos) in inside.iter_mut().zip(&positions) {
             *ok = pos.is_some();
         }
