@@ -1391,10 +1391,34 @@ fn speed_default_profile() {
             .sum();
         (t.elapsed().as_secs_f64(), checksum)
     };
+    // The same with the golden M2 instead of the stored spread (what a
+    // model without spread.abtf makes a pass read), the spread computed.
+    let plain_m2 = || {
+        let t = std::time::Instant::now();
+        let reader = AbtfReader::open(&sample).unwrap();
+        let model = abtf_inspect::golden::GoldenModel::open(&golden).unwrap();
+        let spp = reader.samples_per_plane();
+        let checksum: f64 = (0..reader.plane_count())
+            .into_par_iter()
+            .map_init(
+                || (vec![0f32; spp], vec![0f32; spp], vec![0f32; spp]),
+                |(s, m, sd), i| {
+                    reader.read_plane_f32(i, s).unwrap();
+                    model.mean_and_spread_plane(i, m, sd).unwrap();
+                    f64::from(s[i] + m[i] + sd[i])
+                },
+            )
+            .sum();
+        (t.elapsed().as_secs_f64(), checksum)
+    };
     let mut best_plain = f64::INFINITY;
+    let mut best_plain_m2 = f64::INFINITY;
     let mut best_compare = f64::INFINITY;
-    for round in 0..3 {
+    let mut all = Vec::new();
+    for round in 0..5 {
         let (tp, c) = plain();
+        let (tm, _) = plain_m2();
+        best_plain_m2 = best_plain_m2.min(tm);
         let t = std::time::Instant::now();
         let r = compare(
             &golden,
@@ -1417,10 +1441,25 @@ fn speed_default_profile() {
         }
         best_plain = best_plain.min(tp);
         best_compare = best_compare.min(tc);
+        all.push((tp, tm, tc));
     }
+    let med = |k: usize| {
+        let mut v: Vec<f64> = all.iter().map(|r| [r.0, r.1, r.2][k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
     eprintln!(
-        "best: plain pass {best_plain:.3} s, compare {best_compare:.3} s, ratio {:.2}",
-        best_compare / best_plain
+        "best: plain pass {best_plain:.3} s (with M2: {best_plain_m2:.3} s), compare {best_compare:.3} s, ratio {:.2} ({:.2} against the M2 pass)",
+        best_compare / best_plain,
+        best_compare / best_plain_m2
+    );
+    eprintln!(
+        "median: plain pass {:.3} s (with M2: {:.3} s), compare {:.3} s, ratio {:.2} ({:.2})",
+        med(0),
+        med(1),
+        med(2),
+        med(2) / med(0),
+        med(2) / med(1)
     );
 }
 
