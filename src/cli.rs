@@ -132,6 +132,8 @@ enum Command {
     },
     /// Relight an ABTF (or a compare folder's views) offscreen.
     Render(abtf_inspect::render::cli::RenderArgs),
+    /// List the station's inspection history (reports/history.sqlite).
+    History(abtf_inspect::history::HistoryArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -198,9 +200,8 @@ pub fn main_with_args(args: impl IntoIterator<Item = std::ffi::OsString>) -> Exi
 
 fn run(cli: Cli) -> Result<Outcome> {
     let Some(command) = cli.command else {
-        bail!(
-            "the operator TUI is not part of this build yet; run `abtf-inspect --help` for the commands"
-        );
+        abtf_inspect::tui::run(&abtf_inspect::tui::TuiOptions::default())?;
+        return Ok(Outcome::Ok);
     };
     match command {
         Command::Demo { out, profile } => demo(out, &profile),
@@ -321,6 +322,10 @@ fn run(cli: Cli) -> Result<Outcome> {
         }
         Command::Render(args) => {
             abtf_inspect::render::cli::run(&args)?;
+            Ok(Outcome::Ok)
+        }
+        Command::History(args) => {
+            abtf_inspect::history::run_cli(&args)?;
             Ok(Outcome::Ok)
         }
     }

@@ -1149,7 +1149,7 @@ fn trimmed_ncc(tmpl: &Plane, samp: &Sampler<'_>, map: &LevelMap, keep: f64) -> f
     }
     let n = all.n as f64;
     let vt = all.stt - all.st * all.st / n;
-    if !(vt > 0.0) {
+    if vt.is_nan() || vt <= 0.0 {
         return f64::NAN;
     }
     let a = (all.sts - all.st * all.ss / n) / vt;

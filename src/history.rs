@@ -1,0 +1,527 @@
+//! Inspection history: one row per inspected part, in an embedded SQLite
+//! database in the reports folder (`reports/history.sqlite` by default).
+//!
+//! Why SQLite: the station and later tools (the `history` command, a line
+//! PC's archiver) read and write the same file, possibly at once, and a crash
+//! must never lose a row that was reported as recorded. Every write is one
+//! transaction, committed before the call returns, and the journal is WAL so
+//! readers do not block the station. A busy database is waited for a short
+//! time ([`BUSY_TIMEOUT`]), then reported as [`HistoryError::Locked`]; a file
+//! that is not a database is [`HistoryError::Corrupt`]. Both name the file,
+//! and neither is fatal to the station: it keeps inspecting and says the part
+//! was not recorded.
+
+use rusqlite::{Connection, OpenFlags, params};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The database's file name inside the reports folder.
+pub const DB_FILE: &str = "history.sqlite";
+
+/// How long a write waits for another writer before giving up.
+pub const BUSY_TIMEOUT: Duration = Duration::from_millis(1500);
+
+/// The default database: `reports/history.sqlite`.
+pub fn default_db_path() -> PathBuf {
+    PathBuf::from("reports").join(DB_FILE)
+}
+
+/// Command-line arguments of `abtf-inspect history`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct HistoryArgs {
+    /// Write the whole history as CSV to standard output.
+    #[arg(long)]
+    pub csv: bool,
+    /// The history database (default: reports/history.sqlite).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Only rows whose part id, verdict, profile or golden model contain this.
+    #[arg(long)]
+    pub filter: Option<String>,
+}
+
+/// Why the history could not be read or written; names the database file.
+#[derive(Debug, thiserror::Error)]
+pub enum HistoryError {
+    #[error("{path}: history database is locked by another program (busy for {waited_ms} ms)")]
+    Locked { path: PathBuf, waited_ms: u128 },
+    #[error("{path}: not a valid history database ({message}); move it aside to start a new one")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path}: no history database here")]
+    NotFound { path: PathBuf },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: history database error: {message}")]
+    Sql { path: PathBuf, message: String },
+}
+
+/// One inspection as recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HistoryRecord {
+    /// Row id (0 for a record not yet stored).
+    pub id: i64,
+    pub part_id: String,
+    /// RFC 3339, UTC, seconds.
+    pub time_utc: String,
+    pub profile: String,
+    /// The golden model folder.
+    pub golden: String,
+    /// "pass" or "fail".
+    pub verdict: String,
+    pub defect_count: u32,
+    /// The exported report's `index.html`; empty until exported.
+    pub report_path: String,
+    /// The compare results folder.
+    pub compare_dir: String,
+}
+
+/// Which rows to list.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HistoryFilter {
+    /// Case-insensitive substring of part id, verdict, profile or golden
+    /// model; empty matches everything.
+    pub text: String,
+    /// At most this many rows, newest first; 0 = all.
+    pub limit: usize,
+}
+
+impl HistoryFilter {
+    /// Whether `r` passes the filter (the same rule the SQL query applies).
+    pub fn matches(&self, r: &HistoryRecord) -> bool {
+        let t = self.text.trim().to_lowercase();
+        t.is_empty()
+            || [&r.part_id, &r.verdict, &r.profile, &r.golden]
+                .iter()
+                .any(|f| f.to_lowercase().contains(&t))
+    }
+}
+
+/// An open history database.
+pub struct History {
+    conn: Connection,
+    path: PathBuf,
+}
+
+const SCHEMA: &str = "CREATE TABLE IF NOT EXISTS inspections (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    part_id TEXT NOT NULL,
+    time_utc TEXT NOT NULL,
+    profile TEXT NOT NULL,
+    golden TEXT NOT NULL,
+    verdict TEXT NOT NULL,
+    defect_count INTEGER NOT NULL,
+    report_path TEXT NOT NULL DEFAULT '',
+    compare_dir TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX IF NOT EXISTS inspections_time ON inspections(time_utc);";
+
+fn map_err(path: &Path, e: rusqlite::Error) -> HistoryError {
+    use rusqlite::ErrorCode;
+    if let rusqlite::Error::SqliteFailure(f, msg) = &e {
+        match f.code {
+            ErrorCode::DatabaseBusy | ErrorCode::DatabaseLocked => {
+                return HistoryError::Locked {
+                    path: path.to_path_buf(),
+                    waited_ms: BUSY_TIMEOUT.as_millis(),
+                };
+            }
+            ErrorCode::NotADatabase | ErrorCode::DatabaseCorrupt => {
+                return HistoryError::Corrupt {
+                    path: path.to_path_buf(),
+                    message: msg.clone().unwrap_or_else(|| f.to_string()),
+                };
+            }
+            _ => {}
+        }
+    }
+    HistoryError::Sql {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+impl History {
+    /// Open (creating folder, file and table when missing) the database at
+    /// `path` for reading and writing.
+    pub fn open(path: &Path) -> Result<History, HistoryError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| HistoryError::Io {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        }
+        let conn = Connection::open(path).map_err(|e| map_err(path, e))?;
+        let h = History {
+            conn,
+            path: path.to_path_buf(),
+        };
+        h.prepare(true)?;
+        Ok(h)
+    }
+
+    /// Open an existing database read-only (the `history` command).
+    pub fn open_existing(path: &Path) -> Result<History, HistoryError> {
+        if !path.is_file() {
+            return Err(HistoryError::NotFound {
+                path: path.to_path_buf(),
+            });
+        }
+        let conn = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY)
+            .map_err(|e| map_err(path, e))?;
+        let h = History {
+            conn,
+            path: path.to_path_buf(),
+        };
+        h.prepare(false)?;
+        Ok(h)
+    }
+
+    fn prepare(&self, write: bool) -> Result<(), HistoryError> {
+        let e = |e| map_err(&self.path, e);
+        self.conn.busy_timeout(BUSY_TIMEOUT).map_err(e)?;
+        // Reading the schema is what detects a file that is not a database.
+        let _: i64 = self
+            .conn
+            .query_row("PRAGMA schema_version", [], |r| r.get(0))
+            .map_err(e)?;
+        if write {
+            // WAL: readers never block the station's writes, and a crash
+            // loses nothing that was committed.
+            let _: String = self
+                .conn
+                .query_row("PRAGMA journal_mode=WAL", [], |r| r.get(0))
+                .map_err(e)?;
+            self.conn.execute_batch(SCHEMA).map_err(e)?;
+        }
+        Ok(())
+    }
+
+    /// The database file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Record an inspection in one transaction; returns its row id.
+    pub fn record(&mut self, r: &HistoryRecord) -> Result<i64, HistoryError> {
+        let path = self.path.clone();
+        let e = |e| map_err(&path, e);
+        let tx = self.conn.transaction().map_err(e)?;
+        tx.execute(
+            "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            params![
+                r.part_id,
+                r.time_utc,
+                r.profile,
+                r.golden,
+                r.verdict,
+                r.defect_count,
+                r.report_path,
+                r.compare_dir
+            ],
+        )
+        .map_err(e)?;
+        let id = tx.last_insert_rowid();
+        tx.commit().map_err(e)?;
+        Ok(id)
+    }
+
+    /// Set the report path of row `id` (after an export), in one transaction.
+    pub fn set_report_path(&mut self, id: i64, report_path: &str) -> Result<(), HistoryError> {
+        let path = self.path.clone();
+        let e = |e| map_err(&path, e);
+        let tx = self.conn.transaction().map_err(e)?;
+        let n = tx
+            .execute(
+                "UPDATE inspections SET report_path = ?1 WHERE id = ?2",
+                params![report_path, id],
+            )
+            .map_err(e)?;
+        if n != 1 {
+            return Err(HistoryError::Sql {
+                path: self.path.clone(),
+                message: format!("no inspection with id {id}"),
+            });
+        }
+        tx.commit().map_err(e)?;
+        Ok(())
+    }
+
+    /// Rows passing `filter`, newest first.
+    pub fn list(&self, filter: &HistoryFilter) -> Result<Vec<HistoryRecord>, HistoryError> {
+        let e = |e| map_err(&self.path, e);
+        let pattern = format!("%{}%", escape_like(filter.text.trim()));
+        let limit: i64 = if filter.limit == 0 {
+            -1
+        } else {
+            filter.limit as i64
+        };
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT id, part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir
+                 FROM inspections
+                 WHERE part_id LIKE ?1 ESCAPE '\\' OR verdict LIKE ?1 ESCAPE '\\'
+                    OR profile LIKE ?1 ESCAPE '\\' OR golden LIKE ?1 ESCAPE '\\'
+                 ORDER BY time_utc DESC, id DESC LIMIT ?2",
+            )
+            .map_err(e)?;
+        let rows = stmt
+            .query_map(params![pattern, limit], |r| {
+                Ok(HistoryRecord {
+                    id: r.get(0)?,
+                    part_id: r.get(1)?,
+                    time_utc: r.get(2)?,
+                    profile: r.get(3)?,
+                    golden: r.get(4)?,
+                    verdict: r.get(5)?,
+                    defect_count: r.get(6)?,
+                    report_path: r.get(7)?,
+                    compare_dir: r.get(8)?,
+                })
+            })
+            .map_err(e)?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(e)
+    }
+}
+
+/// `s` with LIKE's wildcards escaped (escape character `\`).
+fn escape_like(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        if matches!(c, '%' | '_' | '\\') {
+            out.push('\\');
+        }
+        out.push(c);
+    }
+    out
+}
+
+/// The CSV header of [`write_csv`].
+pub const CSV_HEADER: [&str; 9] = [
+    "id",
+    "part_id",
+    "time_utc",
+    "profile",
+    "golden",
+    "verdict",
+    "defect_count",
+    "report_path",
+    "compare_dir",
+];
+
+/// Write `records` as CSV (header row first).
+pub fn write_csv<W: Write>(out: W, records: &[HistoryRecord]) -> Result<(), csv::Error> {
+    let mut w = csv::Writer::from_writer(out);
+    w.write_record(CSV_HEADER)?;
+    for r in records {
+        w.write_record([
+            r.id.to_string(),
+            r.part_id.clone(),
+            r.time_utc.clone(),
+            r.profile.clone(),
+            r.golden.clone(),
+            r.verdict.clone(),
+            r.defect_count.to_string(),
+            r.report_path.clone(),
+            r.compare_dir.clone(),
+        ])?;
+    }
+    w.flush()?;
+    Ok(())
+}
+
+/// `abtf-inspect history`: print the history (a table, or CSV with `--csv`).
+pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
+    let path = args.db.clone().unwrap_or_else(default_db_path);
+    let h = History::open_existing(&path)?;
+    let filter = HistoryFilter {
+        text: args.filter.clone().unwrap_or_default(),
+        limit: 0,
+    };
+    let rows = h.list(&filter)?;
+    let stdout = std::io::stdout();
+    let io = |source: std::io::Error| HistoryError::Io {
+        path: PathBuf::from("<stdout>"),
+        source,
+    };
+    if args.csv {
+        write_csv(stdout.lock(), &rows).map_err(|e| match e.into_kind() {
+            csv::ErrorKind::Io(source) => io(source),
+            other => HistoryError::Sql {
+                path: path.clone(),
+                message: format!("{other:?}"),
+            },
+        })?;
+    } else {
+        let mut out = stdout.lock();
+        writeln!(
+            out,
+            "{:<20} {:<20} {:<8} {:<5} {:>7}  report",
+            "time (UTC)", "part", "profile", "verd.", "defects"
+        )
+        .map_err(io)?;
+        for r in &rows {
+            writeln!(
+                out,
+                "{:<20} {:<20} {:<8} {:<5} {:>7}  {}",
+                r.time_utc,
+                r.part_id,
+                r.profile,
+                r.verdict.to_uppercase(),
+                r.defect_count,
+                if r.report_path.is_empty() {
+                    "-"
+                } else {
+                    &r.report_path
+                }
+            )
+            .map_err(io)?;
+        }
+        writeln!(out, "{} inspections in {}", rows.len(), path.display()).map_err(io)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rec(part: &str, time: &str, verdict: &str) -> HistoryRecord {
+        HistoryRecord {
+            id: 0,
+            part_id: part.into(),
+            time_utc: time.into(),
+            profile: "quick".into(),
+            golden: "reports/station/golden-quick".into(),
+            verdict: verdict.into(),
+            defect_count: u32::from(verdict == "fail"),
+            report_path: String::new(),
+            compare_dir: "c".into(),
+        }
+    }
+
+    #[test]
+    fn record_list_filter_and_report_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub").join(DB_FILE);
+        let mut h = History::open(&path).unwrap();
+        let a = h
+            .record(&rec("A-1", "2026-12-13T10:00:00Z", "pass"))
+            .unwrap();
+        let b = h
+            .record(&rec("B_2", "2026-12-13T11:00:00Z", "fail"))
+            .unwrap();
+        h.set_report_path(b, "reports/x/index.html").unwrap();
+        let all = h.list(&HistoryFilter::default()).unwrap();
+        assert_eq!(
+            all.iter().map(|r| r.id).collect::<Vec<_>>(),
+            vec![b, a],
+            "newest first"
+        );
+        assert_eq!(all[0].report_path, "reports/x/index.html");
+        let fails = h
+            .list(&HistoryFilter {
+                text: "FAIL".into(),
+                limit: 0,
+            })
+            .unwrap();
+        assert_eq!(fails.len(), 1, "filter by verdict: {fails:?}");
+        // `_` is a literal, not LIKE's any-character.
+        let underscore = h
+            .list(&HistoryFilter {
+                text: "_".into(),
+                limit: 0,
+            })
+            .unwrap();
+        assert_eq!(
+            underscore.len(),
+            1,
+            "only B_2 holds a literal `_` (unescaped, `_` matches any row)"
+        );
+        let b_only = h
+            .list(&HistoryFilter {
+                text: "b_2".into(),
+                limit: 0,
+            })
+            .unwrap();
+        assert_eq!(b_only.len(), 1);
+        assert!(
+            HistoryFilter {
+                text: "b_2".into(),
+                limit: 0
+            }
+            .matches(&b_only[0])
+        );
+        assert!(h.set_report_path(999, "x").is_err(), "unknown id");
+        drop(h);
+        // Reopened, everything committed is there.
+        let h = History::open_existing(&path).unwrap();
+        assert_eq!(h.list(&HistoryFilter::default()).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn csv_export_has_header_and_rows() {
+        let mut buf = Vec::new();
+        let mut r = rec("P,1", "2026-12-13T10:00:00Z", "pass");
+        r.id = 7;
+        write_csv(&mut buf, &[r]).unwrap();
+        let text = String::from_utf8(buf).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next().unwrap(), CSV_HEADER.join(","));
+        assert!(
+            lines
+                .next()
+                .unwrap()
+                .starts_with("7,\"P,1\",2026-12-13T10:00:00Z,quick,"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn corrupt_database_is_a_clear_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(DB_FILE);
+        std::fs::write(&path, vec![0x5au8; 4096]).unwrap();
+        match History::open(&path) {
+            Err(HistoryError::Corrupt { path: p, .. }) => assert_eq!(p, path),
+            Err(e) => panic!("expected Corrupt, got {e}"),
+            Ok(_) => panic!("expected Corrupt, opened a garbage file"),
+        }
+        let msg = History::open(&path).err().unwrap().to_string();
+        assert!(
+            msg.contains("history.sqlite") && msg.contains("not a valid"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn locked_database_is_reported_as_locked() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(DB_FILE);
+        let mut h = History::open(&path).unwrap();
+        let other = Connection::open(&path).unwrap();
+        other.execute_batch("BEGIN EXCLUSIVE").unwrap();
+        match h.record(&rec("A", "2026-12-13T10:00:00Z", "pass")) {
+            Err(HistoryError::Locked { .. }) => {}
+            Err(e) => panic!("expected Locked, got {e}"),
+            Ok(_) => panic!("expected Locked, the write went through"),
+        }
+        other.execute_batch("ROLLBACK").unwrap();
+        h.record(&rec("A", "2026-12-13T10:00:00Z", "pass")).unwrap();
+    }
+
+    #[test]
+    fn missing_database_for_the_command() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("none.sqlite");
+        assert!(matches!(
+            History::open_existing(&p),
+            Err(HistoryError::NotFound { .. })
+        ));
+    }
+}

@@ -1,0 +1,1408 @@
+//! The station's state and its update rule: `update(&mut App, Event) ->
+//! Vec<Command>`, a pure function (no I/O, no clock), so every key and every
+//! job message can be unit-tested without a terminal or a rig. The event
+//! loop ([`super::run_loop`]) feeds it key presses and job messages and
+//! hands the commands it returns to the job runner ([`super::jobs`]).
+
+use crate::history::{HistoryFilter, HistoryRecord};
+use crate::rig::sim::DefectKind;
+use crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
+use std::path::PathBuf;
+
+/// Profiles the station offers (shipped profiles; F2 cycles).
+pub const PROFILES: [&str; 3] = ["default", "quick", "line-512"];
+
+/// How many good parts the golden screen scans to build a new model.
+/// Six: the golden parts' placements must cover the profile's placement
+/// tolerance, or a part turned beyond their range is judged on interpolated
+/// azimuths (`inspect::planes`); on the default profile three left a good
+/// part failing where six passed it.
+pub const GOLDEN_BUILD_PARTS: usize = 6;
+
+/// Longest part id accepted from the keyboard (barcodes included).
+pub const MAX_PART_ID: usize = 48;
+
+/// Where the station keeps its files.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StationPaths {
+    /// Reports go here (`<root>/<UTC>_<part>/`), and the history database.
+    pub reports_root: PathBuf,
+    /// Scans, compare folders and golden models: `<root>/station`.
+    pub work_dir: PathBuf,
+    /// `<root>/history.sqlite`.
+    pub db: PathBuf,
+    /// Capture folders from an outside rig, one per part id:
+    /// `<root>/station/inbox/<part id>/` (DESIGN.md "Capture folder").
+    pub inbox: PathBuf,
+}
+
+impl StationPaths {
+    pub fn new(reports_root: PathBuf) -> Self {
+        Self {
+            work_dir: reports_root.join("station"),
+            db: reports_root.join(crate::history::DB_FILE),
+            inbox: reports_root.join("station").join("inbox"),
+            reports_root,
+        }
+    }
+
+    /// The capture folder of `part_id` in the inbox.
+    pub fn capture_dir(&self, part_id: &str) -> PathBuf {
+        self.inbox.join(crate::report::sanitize_component(part_id))
+    }
+
+    /// The golden model of `profile` at this station.
+    pub fn golden_dir(&self, profile: &str) -> PathBuf {
+        self.work_dir.join(format!(
+            "golden-{}",
+            crate::report::sanitize_component(profile)
+        ))
+    }
+}
+
+/// Where a part's images come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rig {
+    /// The virtual rig (`rig::sim`), seeded from the part id.
+    Virtual,
+    /// A capture folder per part in [`StationPaths::inbox`], written by the
+    /// line's own capture software.
+    Folder,
+}
+
+impl Rig {
+    pub fn name(self) -> &'static str {
+        match self {
+            Rig::Virtual => "virtual",
+            Rig::Folder => "capture folder",
+        }
+    }
+}
+
+/// A tiny RGB image for the terminal (drawn with half blocks).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Thumb {
+    pub width: u32,
+    pub height: u32,
+    /// Row-major, `width * height` pixels.
+    pub rgb: Vec<[u8; 3]>,
+}
+
+impl Thumb {
+    /// The pixel at (x, y), black outside.
+    pub fn at(&self, x: u32, y: u32) -> [u8; 3] {
+        if x >= self.width || y >= self.height {
+            return [0; 3];
+        }
+        self.rgb
+            .get(y as usize * self.width as usize + x as usize)
+            .copied()
+            .unwrap_or([0; 3])
+    }
+}
+
+/// One defect as the station shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DefectRow {
+    pub id: u32,
+    pub class: String,
+    pub area_mm2: f64,
+    pub peak_score: f32,
+    /// The revealing light (where the defect stands out most).
+    pub theta_deg: f64,
+    pub phi_deg: f64,
+    /// Mean |z| per (θ index, φ index) of [`Outcome::thetas`] × [`Outcome::phis`].
+    pub response: Vec<Vec<f32>>,
+}
+
+/// A finished inspection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    pub part_id: String,
+    pub pass: bool,
+    pub defects: Vec<DefectRow>,
+    pub compare_dir: PathBuf,
+    pub scan_path: PathBuf,
+    /// Row in the history; `None` when it could not be recorded.
+    pub history_id: Option<i64>,
+    /// The lighting grid's θ and φ values, ascending.
+    pub thetas: Vec<f64>,
+    pub phis: Vec<f64>,
+    pub seconds: f64,
+    /// Compare's notes (things that did not stop it, e.g. a sample turned
+    /// beyond the golden parts' range).
+    pub warnings: Vec<String>,
+}
+
+/// What a running inspection is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    Scanning,
+    Comparing,
+    Cancelling,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanState {
+    pub part_id: String,
+    pub stage: Stage,
+    pub done: usize,
+    pub total: usize,
+    pub elapsed_s: f64,
+    /// The latest captured frame.
+    pub thumb: Option<Thumb>,
+}
+
+impl ScanState {
+    /// Frames per second so far.
+    pub fn rate(&self) -> Option<f64> {
+        (self.elapsed_s > 0.0 && self.done > 0).then(|| self.done as f64 / self.elapsed_s)
+    }
+
+    /// Seconds left at the current rate.
+    pub fn eta_s(&self) -> Option<f64> {
+        self.rate()
+            .map(|r| self.total.saturating_sub(self.done) as f64 / r)
+    }
+}
+
+/// The golden / sample / difference views at one light.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Views {
+    pub seq: u64,
+    pub golden: Thumb,
+    pub sample: Thumb,
+    pub difference: Thumb,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum ReportState {
+    Writing,
+    Done(PathBuf),
+    Failed(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultState {
+    pub outcome: Outcome,
+    /// Index into `outcome.defects`.
+    pub selected: usize,
+    /// The light the views show: indices into `outcome.thetas` / `phis`.
+    pub light: (usize, usize),
+    pub views: Option<Views>,
+    /// Sequence number of the latest render request.
+    pub view_seq: u64,
+    pub view_error: Option<String>,
+    pub report: Option<ReportState>,
+    /// Part added to the golden model (F7) already.
+    pub added_to_golden: bool,
+    /// Views show the whole part instead of the selected defect (Tab).
+    pub whole_part: bool,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Phase {
+    Idle,
+    Scanning(ScanState),
+    Result(Box<ResultState>),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Screen {
+    Station,
+    Golden,
+    History,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunSummary {
+    pub count: usize,
+    pub passed: usize,
+    pub failed: usize,
+}
+
+/// What the golden screen knows about the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoldenSummary {
+    pub parts: usize,
+    pub updated_utc: String,
+    pub created_utc: String,
+    pub part_ids: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoldenJob {
+    pub label: String,
+    pub done: usize,
+    pub total: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GoldenState {
+    /// `None` until loaded or when there is no model.
+    pub summary: Option<GoldenSummary>,
+    /// Why there is no summary (no model, unreadable model).
+    pub missing: Option<String>,
+    pub job: Option<GoldenJob>,
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct HistoryView {
+    pub filter: String,
+    pub rows: Vec<HistoryRecord>,
+    pub selected: usize,
+    pub error: Option<String>,
+    pub loading: bool,
+}
+
+impl HistoryView {
+    /// The rows passing the filter, newest first.
+    pub fn visible(&self) -> Vec<&HistoryRecord> {
+        let f = HistoryFilter {
+            text: self.filter.clone(),
+            limit: 0,
+        };
+        self.rows.iter().filter(|r| f.matches(r)).collect()
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    Info,
+    Warn,
+    Error,
+}
+
+/// The whole station.
+#[derive(Debug, Clone, PartialEq)]
+pub struct App {
+    pub paths: StationPaths,
+    pub screen: Screen,
+    /// Index into [`PROFILES`].
+    pub profile: usize,
+    /// Defect the virtual rig puts on the next part (F3 cycles).
+    pub defect: Option<DefectKind>,
+    /// Where parts are scanned from (F8 toggles).
+    pub rig: Rig,
+    pub part_input: String,
+    pub phase: Phase,
+    pub run: RunSummary,
+    pub golden: GoldenState,
+    pub history: HistoryView,
+    pub status: Option<(Level, String)>,
+    /// Parts that passed in this run (candidates to extend the golden model).
+    pub passed_scans: Vec<PathBuf>,
+    /// Terminal size, cols × rows.
+    pub size: (u16, u16),
+    pub quit: bool,
+}
+
+/// Input to [`update`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    Key(KeyEvent),
+    Resize(u16, u16),
+    Job(JobMsg),
+}
+
+/// Messages from background jobs.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobMsg {
+    ScanProgress {
+        done: usize,
+        total: usize,
+        elapsed_s: f64,
+    },
+    Capture(Thumb),
+    Comparing,
+    InspectionDone(Box<Outcome>),
+    InspectionFailed(String),
+    InspectionCancelled,
+    /// Something worth telling that did not stop the job (history not recorded).
+    Note(Level, String),
+    Views(Box<Views>),
+    ViewsFailed {
+        seq: u64,
+        message: String,
+    },
+    ReportDone {
+        path: PathBuf,
+        note: Option<String>,
+    },
+    ReportFailed(String),
+    GoldenProgress(GoldenJob),
+    GoldenDone(String),
+    GoldenFailed(String),
+    GoldenInfo(Result<GoldenSummary, String>),
+    HistoryRows(Result<Vec<HistoryRecord>, String>),
+}
+
+/// A scan + compare to start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InspectRequest {
+    pub part_id: String,
+    pub profile: String,
+    pub golden_dir: PathBuf,
+    pub rig: Rig,
+    /// Virtual rig only.
+    pub defect: Option<DefectKind>,
+}
+
+/// Views to render (the latest request wins).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderRequest {
+    pub seq: u64,
+    pub compare_dir: PathBuf,
+    pub theta_deg: f64,
+    pub phi_deg: f64,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// Zoom on this defect (its box with a margin) instead of the whole part.
+    pub zoom_defect: Option<u32>,
+}
+
+/// What [`update`] asks the job runner to do.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    Inspect(InspectRequest),
+    /// Cancel the running inspection or golden job.
+    Cancel,
+    Render(RenderRequest),
+    ExportReport {
+        compare_dir: PathBuf,
+        history_id: Option<i64>,
+    },
+    BuildGolden {
+        profile: String,
+        golden_dir: PathBuf,
+        parts: usize,
+    },
+    ExtendGolden {
+        profile: String,
+        golden_dir: PathBuf,
+        scans: Vec<PathBuf>,
+    },
+    LoadGolden(PathBuf),
+    LoadHistory,
+    Quit,
+}
+
+/// Size in pixels of each of the three views for a terminal of `size`
+/// (the layout of [`super::ui`]: three side by side right of the defect
+/// list, one text row each for the label; half blocks make a cell two
+/// pixels tall, so square pixels need width = 2 × rows).
+pub fn view_px(size: (u16, u16)) -> (u32, u32) {
+    let (cols, rows) = size;
+    let right = cols.saturating_sub(super::ui::LEFT_COLS + 2) as u32;
+    let w = (right.saturating_sub(2) / 3).max(4);
+    // Body rows below the banner, at most half of them for the views.
+    let body = rows.saturating_sub(super::ui::CHROME_ROWS + super::ui::BANNER_ROWS) as u32;
+    let h_rows = (body / 2).saturating_sub(1).max(2);
+    let side = w.min(2 * h_rows);
+    (side, side)
+}
+
+impl App {
+    pub fn new(paths: StationPaths) -> Self {
+        Self {
+            paths,
+            screen: Screen::Station,
+            profile: 0,
+            defect: None,
+            rig: Rig::Virtual,
+            part_input: String::new(),
+            phase: Phase::Idle,
+            run: RunSummary::default(),
+            golden: GoldenState::default(),
+            history: HistoryView::default(),
+            status: None,
+            passed_scans: Vec::new(),
+            size: (80, 24),
+            quit: false,
+        }
+    }
+
+    pub fn profile_name(&self) -> &'static str {
+        PROFILES[self.profile % PROFILES.len()]
+    }
+
+    pub fn golden_dir(&self) -> PathBuf {
+        self.paths.golden_dir(self.profile_name())
+    }
+
+    /// A scan, compare or golden job is running.
+    pub fn busy(&self) -> bool {
+        matches!(self.phase, Phase::Scanning(_)) || self.golden.job.is_some()
+    }
+
+    /// Commands to issue at start-up.
+    pub fn start(&self) -> Vec<Command> {
+        vec![Command::LoadGolden(self.golden_dir())]
+    }
+
+    fn set_status(&mut self, level: Level, msg: impl Into<String>) {
+        self.status = Some((level, msg.into()));
+    }
+
+    fn render_request(&mut self) -> Option<Command> {
+        let (w, h) = view_px(self.size);
+        let Phase::Result(r) = &mut self.phase else {
+            return None;
+        };
+        let theta = *r.outcome.thetas.get(r.light.0)?;
+        let phi = *r.outcome.phis.get(r.light.1)?;
+        r.view_seq += 1;
+        let zoom_defect = if r.whole_part {
+            None
+        } else {
+            r.outcome.defects.get(r.selected).map(|d| d.id)
+        };
+        Some(Command::Render(RenderRequest {
+            seq: r.view_seq,
+            compare_dir: r.outcome.compare_dir.clone(),
+            theta_deg: theta,
+            phi_deg: phi,
+            width_px: w,
+            height_px: h,
+            zoom_defect,
+        }))
+    }
+}
+
+/// Index of the value in `grid` nearest to `v` (0 for an empty grid).
+pub fn nearest(grid: &[f64], v: f64) -> usize {
+    grid.iter()
+        .enumerate()
+        .min_by(|a, b| (a.1 - v).abs().total_cmp(&(b.1 - v).abs()))
+        .map(|(i, _)| i)
+        .unwrap_or(0)
+}
+
+/// The light that shows defect `index` best (its revealing situation), or
+/// the zenith-most, first-azimuth light when there is no defect.
+fn light_for(outcome: &Outcome, index: usize) -> (usize, usize) {
+    match outcome.defects.get(index) {
+        Some(d) => (
+            nearest(&outcome.thetas, d.theta_deg),
+            nearest(&outcome.phis, d.phi_deg),
+        ),
+        None => (outcome.thetas.len() / 2, 0),
+    }
+}
+
+/// Apply `event` to `app`; returns what to do about it.
+pub fn update(app: &mut App, event: Event) -> Vec<Command> {
+    match event {
+        Event::Key(k) => on_key(app, k),
+        Event::Resize(w, h) => {
+            let before = view_px(app.size);
+            app.size = (w, h);
+            if view_px(app.size) != before {
+                app.render_request().into_iter().collect()
+            } else {
+                vec![]
+            }
+        }
+        Event::Job(m) => on_job(app, m),
+    }
+}
+
+fn on_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
+    if k.kind == KeyEventKind::Release {
+        return vec![];
+    }
+    let ctrl = k.modifiers.contains(KeyModifiers::CONTROL);
+    if ctrl && matches!(k.code, KeyCode::Char('c') | KeyCode::Char('q')) {
+        app.quit = true;
+        return vec![Command::Quit];
+    }
+    match k.code {
+        KeyCode::F(4) => {
+            app.screen = if app.screen == Screen::Golden {
+                Screen::Station
+            } else {
+                Screen::Golden
+            };
+            return vec![Command::LoadGolden(app.golden_dir())];
+        }
+        KeyCode::F(5) => {
+            if app.screen == Screen::History {
+                app.screen = Screen::Station;
+                return vec![];
+            }
+            app.screen = Screen::History;
+            app.history.loading = true;
+            return vec![Command::LoadHistory];
+        }
+        _ => {}
+    }
+    match app.screen {
+        Screen::Station => station_key(app, k, ctrl),
+        Screen::Golden => golden_key(app, k),
+        Screen::History => history_key(app, k),
+    }
+}
+
+fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
+    match k.code {
+        KeyCode::Esc => {
+            if let Phase::Scanning(s) = &mut app.phase {
+                if s.stage != Stage::Cancelling {
+                    s.stage = Stage::Cancelling;
+                    return vec![Command::Cancel];
+                }
+                return vec![];
+            }
+            app.part_input.clear();
+            vec![]
+        }
+        KeyCode::Enter => {
+            if app.busy() {
+                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
+                return vec![];
+            }
+            let part = app.part_input.trim().to_string();
+            if part.is_empty() {
+                app.set_status(Level::Warn, "type a part id first, then press Enter");
+                return vec![];
+            }
+            if app.golden.summary.is_none() {
+                app.set_status(
+                    Level::Error,
+                    format!(
+                        "no golden model for profile {}: press F4, then B to build one",
+                        app.profile_name()
+                    ),
+                );
+                return vec![];
+            }
+            app.part_input.clear();
+            app.status = None;
+            app.phase = Phase::Scanning(ScanState {
+                part_id: part.clone(),
+                stage: Stage::Scanning,
+                done: 0,
+                total: 0,
+                elapsed_s: 0.0,
+                thumb: None,
+            });
+            vec![Command::Inspect(InspectRequest {
+                part_id: part,
+                profile: app.profile_name().to_string(),
+                golden_dir: app.golden_dir(),
+                rig: app.rig,
+                defect: match app.rig {
+                    Rig::Virtual => app.defect,
+                    Rig::Folder => None,
+                },
+            })]
+        }
+        KeyCode::Backspace => {
+            app.part_input.pop();
+            vec![]
+        }
+        KeyCode::F(2) => {
+            if app.busy() {
+                app.set_status(Level::Warn, "cannot change the profile while a job runs");
+                return vec![];
+            }
+            app.profile = (app.profile + 1) % PROFILES.len();
+            app.golden = GoldenState::default();
+            app.passed_scans.clear();
+            vec![Command::LoadGolden(app.golden_dir())]
+        }
+        KeyCode::F(8) => {
+            if app.busy() {
+                app.set_status(Level::Warn, "cannot change the rig while a job runs");
+                return vec![];
+            }
+            app.rig = match app.rig {
+                Rig::Virtual => Rig::Folder,
+                Rig::Folder => Rig::Virtual,
+            };
+            if app.rig == Rig::Folder {
+                app.set_status(
+                    Level::Info,
+                    format!(
+                        "parts are read from capture folders {}/<part id>/",
+                        app.paths.inbox.display()
+                    ),
+                );
+            }
+            vec![]
+        }
+        KeyCode::F(3) => {
+            app.defect = match app.defect {
+                None => Some(DefectKind::ALL[0]),
+                Some(d) => DefectKind::ALL
+                    .iter()
+                    .position(|&x| x == d)
+                    .and_then(|i| DefectKind::ALL.get(i + 1).copied()),
+            };
+            vec![]
+        }
+        KeyCode::F(6) => {
+            let Phase::Result(r) = &mut app.phase else {
+                app.set_status(Level::Warn, "no result to export yet");
+                return vec![];
+            };
+            if r.report == Some(ReportState::Writing) {
+                return vec![];
+            }
+            r.report = Some(ReportState::Writing);
+            vec![Command::ExportReport {
+                compare_dir: r.outcome.compare_dir.clone(),
+                history_id: r.outcome.history_id,
+            }]
+        }
+        KeyCode::F(7) => {
+            if app.golden.job.is_some() {
+                return vec![];
+            }
+            let Phase::Result(r) = &mut app.phase else {
+                return vec![];
+            };
+            if r.added_to_golden {
+                app.set_status(Level::Warn, "this part is in the golden model already");
+                return vec![];
+            }
+            r.added_to_golden = true;
+            let scans = vec![r.outcome.scan_path.clone()];
+            app.golden.job = Some(GoldenJob {
+                label: format!("adding {} to the golden model", r.outcome.part_id),
+                done: 0,
+                total: 0,
+            });
+            vec![Command::ExtendGolden {
+                profile: app.profile_name().to_string(),
+                golden_dir: app.golden_dir(),
+                scans,
+            }]
+        }
+        KeyCode::Up | KeyCode::Down => {
+            let Phase::Result(r) = &mut app.phase else {
+                return vec![];
+            };
+            let n = r.outcome.defects.len();
+            if n == 0 {
+                return vec![];
+            }
+            r.selected = if k.code == KeyCode::Up {
+                (r.selected + n - 1) % n
+            } else {
+                (r.selected + 1) % n
+            };
+            r.light = light_for(&r.outcome, r.selected);
+            app.render_request().into_iter().collect()
+        }
+        KeyCode::Tab => {
+            let Phase::Result(r) = &mut app.phase else {
+                return vec![];
+            };
+            if r.outcome.defects.is_empty() {
+                return vec![];
+            }
+            r.whole_part = !r.whole_part;
+            app.render_request().into_iter().collect()
+        }
+        KeyCode::Left | KeyCode::Right | KeyCode::PageUp | KeyCode::PageDown => {
+            let Phase::Result(r) = &mut app.phase else {
+                return vec![];
+            };
+            let (nt, np) = (r.outcome.thetas.len(), r.outcome.phis.len());
+            if nt == 0 || np == 0 {
+                return vec![];
+            }
+            let (t, p) = r.light;
+            r.light = match k.code {
+                KeyCode::Left => (t, (p + np - 1) % np),
+                KeyCode::Right => (t, (p + 1) % np),
+                KeyCode::PageUp => (t.saturating_sub(1), p),
+                _ => ((t + 1).min(nt - 1), p),
+            };
+            app.render_request().into_iter().collect()
+        }
+        KeyCode::Char(c) if !ctrl => {
+            if !c.is_control() && app.part_input.chars().count() < MAX_PART_ID {
+                app.part_input.push(c);
+            }
+            vec![]
+        }
+        _ => vec![],
+    }
+}
+
+fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
+    match k.code {
+        KeyCode::Esc => {
+            if app.golden.job.is_some() {
+                return vec![Command::Cancel];
+            }
+            app.screen = Screen::Station;
+            vec![]
+        }
+        KeyCode::Char('b') | KeyCode::Char('B') => {
+            if app.busy() {
+                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
+                return vec![];
+            }
+            app.golden.job = Some(GoldenJob {
+                label: format!("scanning {GOLDEN_BUILD_PARTS} good parts"),
+                done: 0,
+                total: 0,
+            });
+            vec![Command::BuildGolden {
+                profile: app.profile_name().to_string(),
+                golden_dir: app.golden_dir(),
+                parts: GOLDEN_BUILD_PARTS,
+            }]
+        }
+        KeyCode::Char('e') | KeyCode::Char('E') => {
+            if app.busy() {
+                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
+                return vec![];
+            }
+            if app.golden.summary.is_none() {
+                app.set_status(
+                    Level::Error,
+                    "no golden model to extend: press B to build one",
+                );
+                return vec![];
+            }
+            if app.passed_scans.is_empty() {
+                app.set_status(
+                    Level::Warn,
+                    "no passed parts in this run to add (inspect good parts first)",
+                );
+                return vec![];
+            }
+            let scans = std::mem::take(&mut app.passed_scans);
+            app.golden.job = Some(GoldenJob {
+                label: format!("adding {} passed parts", scans.len()),
+                done: 0,
+                total: 0,
+            });
+            vec![Command::ExtendGolden {
+                profile: app.profile_name().to_string(),
+                golden_dir: app.golden_dir(),
+                scans,
+            }]
+        }
+        _ => vec![],
+    }
+}
+
+fn history_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
+    let h = &mut app.history;
+    match k.code {
+        KeyCode::Esc => {
+            if h.filter.is_empty() {
+                app.screen = Screen::Station;
+            } else {
+                h.filter.clear();
+                h.selected = 0;
+            }
+        }
+        KeyCode::Backspace => {
+            h.filter.pop();
+            h.selected = 0;
+        }
+        KeyCode::Up => h.selected = h.selected.saturating_sub(1),
+        KeyCode::Down => {
+            let n = h.visible().len();
+            if h.selected + 1 < n {
+                h.selected += 1;
+            }
+        }
+        KeyCode::Char(c) if !c.is_control() => {
+            h.filter.push(c);
+            h.selected = 0;
+        }
+        _ => {}
+    }
+    vec![]
+}
+
+fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
+    match m {
+        JobMsg::ScanProgress {
+            done,
+            total,
+            elapsed_s,
+        } => {
+            if let Phase::Scanning(s) = &mut app.phase {
+                s.done = done;
+                s.total = total;
+                s.elapsed_s = elapsed_s;
+            } else if let Some(j) = &mut app.golden.job {
+                j.done = done;
+                j.total = total;
+            }
+            vec![]
+        }
+        JobMsg::Capture(t) => {
+            if let Phase::Scanning(s) = &mut app.phase {
+                s.thumb = Some(t);
+            }
+            vec![]
+        }
+        JobMsg::Comparing => {
+            if let Phase::Scanning(s) = &mut app.phase
+                && s.stage == Stage::Scanning
+            {
+                s.stage = Stage::Comparing;
+            }
+            vec![]
+        }
+        JobMsg::InspectionDone(outcome) => {
+            app.run.count += 1;
+            if outcome.pass {
+                app.run.passed += 1;
+                app.passed_scans.push(outcome.scan_path.clone());
+            } else {
+                app.run.failed += 1;
+            }
+            let light = light_for(&outcome, 0);
+            // A note from this inspection's jobs (history) comes first.
+            if app.status.is_none()
+                && let Some(w) = outcome.warnings.first()
+            {
+                app.set_status(Level::Warn, format!("note: {w}"));
+            }
+            app.phase = Phase::Result(Box::new(ResultState {
+                outcome: *outcome,
+                selected: 0,
+                light,
+                views: None,
+                view_seq: 0,
+                view_error: None,
+                report: None,
+                added_to_golden: false,
+                whole_part: false,
+            }));
+            app.render_request().into_iter().collect()
+        }
+        JobMsg::InspectionFailed(msg) => {
+            app.phase = Phase::Idle;
+            app.set_status(Level::Error, msg);
+            vec![]
+        }
+        JobMsg::InspectionCancelled => {
+            app.phase = Phase::Idle;
+            app.set_status(Level::Info, "scan cancelled; nothing was written");
+            vec![]
+        }
+        JobMsg::Note(level, msg) => {
+            app.set_status(level, msg);
+            vec![]
+        }
+        JobMsg::Views(v) => {
+            if let Phase::Result(r) = &mut app.phase
+                && v.seq == r.view_seq
+            {
+                r.views = Some(*v);
+                r.view_error = None;
+            }
+            vec![]
+        }
+        JobMsg::ViewsFailed { seq, message } => {
+            if let Phase::Result(r) = &mut app.phase
+                && seq == r.view_seq
+            {
+                r.view_error = Some(message);
+            }
+            vec![]
+        }
+        JobMsg::ReportDone { path, note } => {
+            if let Phase::Result(r) = &mut app.phase {
+                r.report = Some(ReportState::Done(path.clone()));
+            }
+            match note {
+                Some(n) => app.set_status(Level::Warn, n),
+                None => app.set_status(Level::Info, format!("report written: {}", path.display())),
+            }
+            vec![]
+        }
+        JobMsg::ReportFailed(msg) => {
+            if let Phase::Result(r) = &mut app.phase {
+                r.report = Some(ReportState::Failed(msg.clone()));
+            }
+            app.set_status(Level::Error, format!("report not written: {msg}"));
+            vec![]
+        }
+        JobMsg::GoldenProgress(j) => {
+            app.golden.job = Some(j);
+            vec![]
+        }
+        JobMsg::GoldenDone(msg) => {
+            app.golden.job = None;
+            app.set_status(Level::Info, msg);
+            vec![Command::LoadGolden(app.golden_dir())]
+        }
+        JobMsg::GoldenFailed(msg) => {
+            app.golden.job = None;
+            app.set_status(Level::Error, msg);
+            vec![Command::LoadGolden(app.golden_dir())]
+        }
+        JobMsg::GoldenInfo(r) => {
+            match r {
+                Ok(s) => {
+                    app.golden.summary = Some(s);
+                    app.golden.missing = None;
+                }
+                Err(e) => {
+                    app.golden.summary = None;
+                    app.golden.missing = Some(e);
+                }
+            }
+            vec![]
+        }
+        JobMsg::HistoryRows(r) => {
+            app.history.loading = false;
+            match r {
+                Ok(rows) => {
+                    app.history.rows = rows;
+                    app.history.error = None;
+                }
+                Err(e) => app.history.error = Some(e),
+            }
+            let n = app.history.visible().len();
+            app.history.selected = app.history.selected.min(n.saturating_sub(1));
+            vec![]
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub fn key(code: KeyCode) -> Event {
+        Event::Key(KeyEvent::new(code, KeyModifiers::NONE))
+    }
+
+    pub fn typed(app: &mut App, s: &str) {
+        for c in s.chars() {
+            update(app, key(KeyCode::Char(c)));
+        }
+    }
+
+    pub fn golden_summary() -> GoldenSummary {
+        GoldenSummary {
+            parts: 3,
+            updated_utc: "2026-12-13T14:00:00Z".into(),
+            created_utc: "2026-12-13T13:00:00Z".into(),
+            part_ids: vec![
+                "GOOD-REF-1".into(),
+                "GOOD-REF-2".into(),
+                "GOOD-REF-3".into(),
+            ],
+        }
+    }
+
+    pub fn outcome(pass: bool) -> Outcome {
+        let thetas = vec![10.0, 30.0, 50.0, 70.0];
+        let phis = vec![0.0, 90.0, 180.0, 270.0];
+        let resp = |k: usize| {
+            (0..4)
+                .map(|t| (0..4).map(|p| ((t * 4 + p + k) % 7) as f32).collect())
+                .collect()
+        };
+        let defects = if pass {
+            vec![]
+        } else {
+            vec![
+                DefectRow {
+                    id: 1,
+                    class: "scratch".into(),
+                    area_mm2: 1.25,
+                    peak_score: 14.5,
+                    theta_deg: 70.0,
+                    phi_deg: 90.0,
+                    response: resp(0),
+                },
+                DefectRow {
+                    id: 2,
+                    class: "dent".into(),
+                    area_mm2: 0.5,
+                    peak_score: 8.0,
+                    theta_deg: 30.0,
+                    phi_deg: 180.0,
+                    response: resp(3),
+                },
+            ]
+        };
+        Outcome {
+            part_id: if pass { "P-2" } else { "P-1" }.into(),
+            pass,
+            defects,
+            compare_dir: PathBuf::from("reports/station/compare/P-1"),
+            scan_path: PathBuf::from("reports/station/scans/P-1.abtf"),
+            history_id: Some(1),
+            thetas,
+            phis,
+            seconds: 0.8,
+            warnings: vec![],
+        }
+    }
+
+    pub fn ready_app() -> App {
+        let mut app = App::new(StationPaths::new(PathBuf::from("reports")));
+        update(
+            &mut app,
+            Event::Job(JobMsg::GoldenInfo(Ok(golden_summary()))),
+        );
+        app
+    }
+
+    #[test]
+    fn typing_and_enter_start_an_inspection() {
+        let mut app = ready_app();
+        typed(&mut app, "A-1042");
+        assert_eq!(app.part_input, "A-1042");
+        update(&mut app, key(KeyCode::Backspace));
+        typed(&mut app, "3");
+        let cmds = update(&mut app, key(KeyCode::Enter));
+        assert_eq!(
+            cmds,
+            vec![Command::Inspect(InspectRequest {
+                part_id: "A-1043".into(),
+                profile: "default".into(),
+                golden_dir: PathBuf::from("reports/station/golden-default"),
+                rig: Rig::Virtual,
+                defect: None,
+            })]
+        );
+        assert!(app.part_input.is_empty(), "input cleared for the next part");
+        assert!(matches!(app.phase, Phase::Scanning(_)));
+        // A second Enter while busy starts nothing.
+        typed(&mut app, "B");
+        assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+    }
+
+    #[test]
+    fn f8_switches_to_capture_folders_without_defects() {
+        let mut app = ready_app();
+        update(&mut app, key(KeyCode::F(3)));
+        update(&mut app, key(KeyCode::F(8)));
+        assert_eq!(app.rig, Rig::Folder);
+        assert!(
+            app.status
+                .as_ref()
+                .unwrap()
+                .1
+                .contains("reports/station/inbox")
+        );
+        typed(&mut app, "F-1");
+        let cmds = update(&mut app, key(KeyCode::Enter));
+        assert!(
+            matches!(&cmds[..], [Command::Inspect(r)] if r.rig == Rig::Folder && r.defect.is_none()),
+            "{cmds:?}"
+        );
+        assert_eq!(
+            app.paths.capture_dir("../x"),
+            PathBuf::from("reports/station/inbox").join(crate::report::sanitize_component("../x"))
+        );
+    }
+
+    #[test]
+    fn enter_without_golden_or_part_id_explains() {
+        let mut app = App::new(StationPaths::new(PathBuf::from("r")));
+        assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+        assert!(app.status.as_ref().unwrap().1.contains("part id"));
+        typed(&mut app, "X");
+        assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+        let (level, msg) = app.status.clone().unwrap();
+        assert_eq!(level, Level::Error);
+        assert!(msg.contains("F4"), "{msg}");
+        assert_eq!(app.phase, Phase::Idle);
+    }
+
+    #[test]
+    fn progress_rate_eta_and_cancel() {
+        let mut app = ready_app();
+        typed(&mut app, "A");
+        update(&mut app, key(KeyCode::Enter));
+        update(
+            &mut app,
+            Event::Job(JobMsg::ScanProgress {
+                done: 20,
+                total: 80,
+                elapsed_s: 0.5,
+            }),
+        );
+        let Phase::Scanning(s) = &app.phase else {
+            panic!("expected scanning, got {:?}", app.phase)
+        };
+        assert_eq!(s.rate(), Some(40.0));
+        assert_eq!(s.eta_s(), Some(1.5));
+        assert_eq!(update(&mut app, key(KeyCode::Esc)), vec![Command::Cancel]);
+        assert!(
+            update(&mut app, key(KeyCode::Esc)).is_empty(),
+            "cancel once"
+        );
+        update(&mut app, Event::Job(JobMsg::InspectionCancelled));
+        assert_eq!(app.phase, Phase::Idle);
+        assert_eq!(
+            app.run,
+            RunSummary::default(),
+            "a cancelled scan is not counted"
+        );
+    }
+
+    #[test]
+    fn result_counts_selects_defects_and_moves_the_light() {
+        let mut app = ready_app();
+        typed(&mut app, "P-1");
+        update(&mut app, key(KeyCode::Enter));
+        let cmds = update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(false)))),
+        );
+        assert_eq!(
+            app.run,
+            RunSummary {
+                count: 1,
+                passed: 0,
+                failed: 1
+            }
+        );
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("expected a render request, got {cmds:?}")
+        };
+        assert_eq!(
+            (r.theta_deg, r.phi_deg, r.seq),
+            (70.0, 90.0, 1),
+            "defect 1's light"
+        );
+        assert_eq!(r.zoom_defect, Some(1), "zoomed on the selected defect");
+        let cmds = update(&mut app, key(KeyCode::Tab));
+        assert!(
+            matches!(&cmds[..], [Command::Render(r)] if r.zoom_defect.is_none()),
+            "Tab shows the whole part: {cmds:?}"
+        );
+        update(&mut app, key(KeyCode::Tab));
+        let cmds = update(&mut app, key(KeyCode::Down));
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("expected a render request, got {cmds:?}")
+        };
+        assert_eq!((r.theta_deg, r.phi_deg), (30.0, 180.0), "defect 2's light");
+        let cmds = update(&mut app, key(KeyCode::Right));
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("{cmds:?}")
+        };
+        assert_eq!(r.phi_deg, 270.0);
+        let cmds = update(&mut app, key(KeyCode::Right));
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("{cmds:?}")
+        };
+        assert_eq!(r.phi_deg, 0.0, "φ wraps");
+        let cmds = update(&mut app, key(KeyCode::PageUp));
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("{cmds:?}")
+        };
+        assert_eq!((r.theta_deg, r.seq), (10.0, 7));
+        // Stale views are ignored, the current ones kept.
+        let t = Thumb {
+            width: 1,
+            height: 1,
+            rgb: vec![[1, 2, 3]],
+        };
+        let v = |seq| Views {
+            seq,
+            golden: t.clone(),
+            sample: t.clone(),
+            difference: t.clone(),
+        };
+        update(&mut app, Event::Job(JobMsg::Views(Box::new(v(6)))));
+        let Phase::Result(res) = &app.phase else {
+            panic!()
+        };
+        assert!(res.views.is_none(), "seq 6 is stale");
+        update(&mut app, Event::Job(JobMsg::Views(Box::new(v(7)))));
+        let Phase::Result(res) = &app.phase else {
+            panic!()
+        };
+        assert_eq!(res.views.as_ref().map(|v| v.seq), Some(7));
+    }
+
+    #[test]
+    fn export_and_next_part() {
+        let mut app = ready_app();
+        update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(true)))),
+        );
+        assert_eq!(app.passed_scans.len(), 1);
+        let cmds = update(&mut app, key(KeyCode::F(6)));
+        assert_eq!(
+            cmds,
+            vec![Command::ExportReport {
+                compare_dir: PathBuf::from("reports/station/compare/P-1"),
+                history_id: Some(1)
+            }]
+        );
+        assert!(
+            update(&mut app, key(KeyCode::F(6))).is_empty(),
+            "one export at a time"
+        );
+        update(
+            &mut app,
+            Event::Job(JobMsg::ReportDone {
+                path: PathBuf::from("reports/x/index.html"),
+                note: None,
+            }),
+        );
+        let Phase::Result(r) = &app.phase else {
+            panic!()
+        };
+        assert_eq!(
+            r.report,
+            Some(ReportState::Done(PathBuf::from("reports/x/index.html")))
+        );
+        typed(&mut app, "NEXT");
+        let cmds = update(&mut app, key(KeyCode::Enter));
+        assert!(
+            matches!(&cmds[..], [Command::Inspect(r)] if r.part_id == "NEXT"),
+            "{cmds:?}"
+        );
+        assert_eq!(app.run.count, 1, "the summary stays");
+    }
+
+    #[test]
+    fn f_keys_cycle_profile_and_defect_and_switch_screens() {
+        let mut app = ready_app();
+        let cmds = update(&mut app, key(KeyCode::F(2)));
+        assert_eq!(app.profile_name(), "quick");
+        assert_eq!(
+            cmds,
+            vec![Command::LoadGolden(PathBuf::from(
+                "reports/station/golden-quick"
+            ))]
+        );
+        assert!(
+            app.golden.summary.is_none(),
+            "the other profile's model is not known yet"
+        );
+        let mut seen = vec![app.defect];
+        for _ in 0..5 {
+            update(&mut app, key(KeyCode::F(3)));
+            seen.push(app.defect);
+        }
+        assert_eq!(
+            seen,
+            vec![
+                None,
+                Some(DefectKind::Scratch),
+                Some(DefectKind::Dent),
+                Some(DefectKind::Stain),
+                Some(DefectKind::Coating),
+                None
+            ]
+        );
+        assert_eq!(
+            update(&mut app, key(KeyCode::F(5))),
+            vec![Command::LoadHistory]
+        );
+        assert_eq!(app.screen, Screen::History);
+        update(&mut app, key(KeyCode::Esc));
+        assert_eq!(app.screen, Screen::Station);
+        update(&mut app, key(KeyCode::F(4)));
+        assert_eq!(app.screen, Screen::Golden);
+        let ctrl_c = Event::Key(KeyEvent::new(KeyCode::Char('c'), KeyModifiers::CONTROL));
+        assert_eq!(update(&mut app, ctrl_c), vec![Command::Quit]);
+        assert!(app.quit);
+    }
+
+    #[test]
+    fn golden_screen_build_and_extend() {
+        let mut app = App::new(StationPaths::new(PathBuf::from("r")));
+        update(&mut app, key(KeyCode::F(4)));
+        update(&mut app, key(KeyCode::Char('e')));
+        assert!(app.status.as_ref().unwrap().1.contains("no golden model"));
+        let cmds = update(&mut app, key(KeyCode::Char('b')));
+        assert_eq!(
+            cmds,
+            vec![Command::BuildGolden {
+                profile: "default".into(),
+                golden_dir: PathBuf::from("r/station/golden-default"),
+                parts: GOLDEN_BUILD_PARTS
+            }]
+        );
+        assert!(update(&mut app, key(KeyCode::Char('b'))).is_empty(), "busy");
+        assert_eq!(update(&mut app, key(KeyCode::Esc)), vec![Command::Cancel]);
+        let cmds = update(&mut app, Event::Job(JobMsg::GoldenDone("built".into())));
+        assert_eq!(
+            cmds,
+            vec![Command::LoadGolden(PathBuf::from(
+                "r/station/golden-default"
+            ))]
+        );
+        update(
+            &mut app,
+            Event::Job(JobMsg::GoldenInfo(Ok(golden_summary()))),
+        );
+        app.passed_scans.push(PathBuf::from("a.abtf"));
+        let cmds = update(&mut app, key(KeyCode::Char('e')));
+        assert!(
+            matches!(&cmds[..], [Command::ExtendGolden { scans, .. }] if scans.len() == 1),
+            "{cmds:?}"
+        );
+    }
+
+    #[test]
+    fn history_filter_and_selection() {
+        let mut app = ready_app();
+        update(&mut app, key(KeyCode::F(5)));
+        let row = |id: i64, part: &str, verdict: &str| HistoryRecord {
+            id,
+            part_id: part.into(),
+            time_utc: format!("2026-12-13T10:0{id}:00Z"),
+            profile: "quick".into(),
+            golden: "g".into(),
+            verdict: verdict.into(),
+            defect_count: 0,
+            report_path: String::new(),
+            compare_dir: String::new(),
+        };
+        update(
+            &mut app,
+            Event::Job(JobMsg::HistoryRows(Ok(vec![
+                row(3, "C", "pass"),
+                row(2, "B", "fail"),
+                row(1, "A", "pass"),
+            ]))),
+        );
+        assert_eq!(app.history.visible().len(), 3);
+        update(&mut app, key(KeyCode::Down));
+        update(&mut app, key(KeyCode::Down));
+        update(&mut app, key(KeyCode::Down));
+        assert_eq!(app.history.selected, 2, "stops at the last row");
+        typed(&mut app, "fail");
+        assert_eq!(app.history.visible().len(), 1);
+        assert_eq!(app.history.selected, 0);
+        update(&mut app, key(KeyCode::Esc));
+        assert!(app.history.filter.is_empty(), "first Esc clears the filter");
+        assert_eq!(app.screen, Screen::History);
+    }
+
+    #[test]
+    fn view_size_fits_80x24_and_grows() {
+        let (w, h) = view_px((80, 24));
+        assert!(w >= 8 && w == h, "80×24 views {w}×{h}");
+        assert!(
+            3 * w + 2 + super::super::ui::LEFT_COLS as u32 + 2 <= 80,
+            "views fit in 80 cols"
+        );
+        let (w2, _) = view_px((200, 60));
+        assert!(w2 > w, "bigger terminal, bigger views: {w2} vs {w}");
+        let (w3, _) = view_px((10, 5));
+        assert!(w3 >= 2, "tiny terminal still gets a size");
+    }
+
+    #[test]
+    fn nearest_picks_closest() {
+        assert_eq!(nearest(&[0.0, 45.0, 90.0], 50.0), 1);
+        assert_eq!(nearest(&[], 50.0), 0);
+    }
+}

@@ -1,0 +1,902 @@
+//! Background jobs of the station: every scan, compare, golden build,
+//! render and report runs on its own thread and reports typed progress
+//! ([`JobMsg`]) over one channel, which the UI drains on every tick; the UI
+//! thread never waits on any of them.
+//!
+//! Cancelling (Esc) sets a shared flag. A scan checks it before every frame
+//! (the wrapping [`ProgressSource`] fails the next `load`, so `build_abtf`
+//! aborts and removes its temporary file); compare and golden builds check
+//! it themselves and write nothing. A cancelled inspection also removes the
+//! scan it had finished, so no half-done inspection is left behind.
+
+use super::app::{
+    Command, GoldenJob, GoldenSummary, InspectRequest, JobMsg, Level, Outcome, RenderRequest, Rig,
+    StationPaths, Thumb, Views,
+};
+use crate::build::{BuildOptions, build_abtf};
+use crate::golden::{
+    GoldenModel, GoldenOptions, GoldenProgress, build_golden_with_progress,
+    extend_golden_with_progress,
+};
+use crate::history::{History, HistoryFilter, HistoryRecord};
+use crate::image_buf::ImageF32;
+use crate::inspect::{CompareError, CompareOptions, Verdict, compare};
+use crate::profile::Profile;
+use crate::rig::folder::FolderRig;
+use crate::rig::sim::{DefectSpec, SimRig};
+use crate::rig::{CaptureGeometry, FrameInfo, FrameSource, RigError};
+use image::RgbaImage;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Edge of the live capture thumbnail, pixels.
+const CAPTURE_THUMB_PX: u32 = 48;
+/// At most this often a capture thumbnail is made.
+const CAPTURE_THUMB_EVERY: Duration = Duration::from_millis(150);
+/// The text of the error a cancelled scan's `load` returns.
+const CANCELLED: &str = "cancelled by the operator";
+
+/// Runs [`Command`]s on threads; collects their messages.
+pub struct Jobs {
+    paths: StationPaths,
+    tx: Sender<JobMsg>,
+    rx: Receiver<JobMsg>,
+    cancel: Arc<AtomicBool>,
+    workers: Vec<JoinHandle<()>>,
+    render_tx: Option<Sender<RenderRequest>>,
+    render: Option<JoinHandle<()>>,
+}
+
+impl Jobs {
+    pub fn new(paths: StationPaths) -> Self {
+        let (tx, rx) = channel();
+        let (render_tx, render_rx) = channel::<RenderRequest>();
+        let rtx = tx.clone();
+        let render = std::thread::Builder::new()
+            .name("tui-render".into())
+            .spawn(move || render_worker(render_rx, rtx))
+            .ok();
+        Self {
+            paths,
+            tx,
+            rx,
+            cancel: Arc::new(AtomicBool::new(false)),
+            workers: Vec::new(),
+            render_tx: Some(render_tx),
+            render,
+        }
+    }
+
+    /// Messages that arrived since the last call (never blocks).
+    pub fn drain(&mut self) -> Vec<JobMsg> {
+        self.workers.retain(|w| !w.is_finished());
+        self.rx.try_iter().collect()
+    }
+
+    /// Start `cmd` (returns at once).
+    pub fn execute(&mut self, cmd: Command) {
+        let tx = self.tx.clone();
+        let paths = self.paths.clone();
+        match cmd {
+            Command::Quit => {}
+            Command::Cancel => self.cancel.store(true, Ordering::SeqCst),
+            Command::Render(r) => {
+                if let Some(rtx) = &self.render_tx
+                    && rtx.send(r.clone()).is_err()
+                {
+                    let _ = tx.send(JobMsg::ViewsFailed {
+                        seq: r.seq,
+                        message: "the render thread stopped".into(),
+                    });
+                }
+            }
+            Command::Inspect(req) => {
+                let cancel = self.fresh_cancel();
+                self.spawn("tui-inspect", JobMsg::InspectionFailed, move || {
+                    let msg = inspect(&paths, &req, &cancel, &tx);
+                    let _ = tx.send(msg);
+                });
+            }
+            Command::ExportReport {
+                compare_dir,
+                history_id,
+            } => self.spawn("tui-report", JobMsg::ReportFailed, move || {
+                let _ = tx.send(export(&paths, &compare_dir, history_id));
+            }),
+            Command::BuildGolden {
+                profile,
+                golden_dir,
+                parts,
+            } => {
+                let cancel = self.fresh_cancel();
+                self.spawn("tui-golden", JobMsg::GoldenFailed, move || {
+                    let msg = match build_new_golden(
+                        &paths,
+                        &profile,
+                        &golden_dir,
+                        parts,
+                        &cancel,
+                        &tx,
+                    ) {
+                        Ok(m) => JobMsg::GoldenDone(m),
+                        Err(e) => JobMsg::GoldenFailed(e),
+                    };
+                    let _ = tx.send(msg);
+                });
+            }
+            Command::ExtendGolden {
+                profile,
+                golden_dir,
+                scans,
+            } => {
+                let cancel = self.fresh_cancel();
+                self.spawn("tui-golden", JobMsg::GoldenFailed, move || {
+                    let msg = match extend(&profile, &golden_dir, &scans, &cancel, &tx) {
+                        Ok(m) => JobMsg::GoldenDone(m),
+                        Err(e) => JobMsg::GoldenFailed(e),
+                    };
+                    let _ = tx.send(msg);
+                });
+            }
+            Command::LoadGolden(dir) => self.spawn(
+                "tui-golden-info",
+                |m| JobMsg::GoldenInfo(Err(m)),
+                move || {
+                    let _ = tx.send(JobMsg::GoldenInfo(golden_summary(&dir)));
+                },
+            ),
+            Command::LoadHistory => self.spawn(
+                "tui-history",
+                |m| JobMsg::HistoryRows(Err(m)),
+                move || {
+                    let r = History::open(&paths.db)
+                        .and_then(|h| {
+                            h.list(&HistoryFilter {
+                                text: String::new(),
+                                limit: 2000,
+                            })
+                        })
+                        .map_err(|e| e.to_string());
+                    let _ = tx.send(JobMsg::HistoryRows(r));
+                },
+            ),
+        }
+    }
+
+    fn fresh_cancel(&mut self) -> Arc<AtomicBool> {
+        self.cancel = Arc::new(AtomicBool::new(false));
+        self.cancel.clone()
+    }
+
+    /// Run `f` on a thread named `name`. Should it panic, `on_panic` turns
+    /// the panic message into the job's failure message, so the station
+    /// leaves its busy state and says what happened.
+    fn spawn(
+        &mut self,
+        name: &str,
+        on_panic: impl FnOnce(String) -> JobMsg + Send + 'static,
+        f: impl FnOnce() + Send + 'static,
+    ) {
+        let tx = self.tx.clone();
+        let job = move || {
+            if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+                let _ = tx.send(on_panic(format!(
+                    "internal error: {}",
+                    panic_text(&payload)
+                )));
+            }
+        };
+        match std::thread::Builder::new().name(name.into()).spawn(job) {
+            Ok(h) => self.workers.push(h),
+            Err(e) => {
+                let _ = self.tx.send(JobMsg::Note(
+                    Level::Error,
+                    format!("cannot start a background job: {e}"),
+                ));
+            }
+        }
+    }
+
+    /// Cancel everything and wait for the workers, so that no job is cut
+    /// off mid-write when the process exits.
+    pub fn shutdown(&mut self) {
+        self.cancel.store(true, Ordering::SeqCst);
+        self.render_tx = None;
+        for w in self.workers.drain(..) {
+            let _ = w.join();
+        }
+        if let Some(r) = self.render.take() {
+            let _ = r.join();
+        }
+    }
+}
+
+impl Drop for Jobs {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// A [`FrameSource`] that counts frames, reports progress, keeps the latest
+/// frame as a thumbnail and fails the next frame once cancelled.
+pub struct ProgressSource<'a> {
+    inner: &'a dyn FrameSource,
+    cancel: &'a AtomicBool,
+    done: AtomicUsize,
+    start: Instant,
+    last_thumb: Mutex<Option<Instant>>,
+    tx: Mutex<Sender<JobMsg>>,
+}
+
+impl<'a> ProgressSource<'a> {
+    pub fn new(inner: &'a dyn FrameSource, cancel: &'a AtomicBool, tx: Sender<JobMsg>) -> Self {
+        Self {
+            inner,
+            cancel,
+            done: AtomicUsize::new(0),
+            start: Instant::now(),
+            last_thumb: Mutex::new(None),
+            tx: Mutex::new(tx),
+        }
+    }
+
+    fn send(&self, m: JobMsg) {
+        if let Ok(tx) = self.tx.lock() {
+            let _ = tx.send(m);
+        }
+    }
+}
+
+impl FrameSource for ProgressSource<'_> {
+    fn geometry(&self) -> &CaptureGeometry {
+        self.inner.geometry()
+    }
+    fn frames(&self) -> &[FrameInfo] {
+        self.inner.frames()
+    }
+    fn load(&self, index: usize) -> Result<ImageF32, RigError> {
+        if self.cancel.load(Ordering::SeqCst) {
+            return Err(RigError::Other(CANCELLED.into()));
+        }
+        let img = self.inner.load(index)?;
+        let done = self.done.fetch_add(1, Ordering::SeqCst) + 1;
+        self.send(JobMsg::ScanProgress {
+            done,
+            total: self.inner.frames().len(),
+            elapsed_s: self.start.elapsed().as_secs_f64(),
+        });
+        let due = match self.last_thumb.lock() {
+            Ok(mut last) => {
+                let due = last.is_none_or(|t| t.elapsed() >= CAPTURE_THUMB_EVERY);
+                if due {
+                    *last = Some(Instant::now());
+                }
+                due
+            }
+            Err(_) => false,
+        };
+        if due {
+            self.send(JobMsg::Capture(thumb_of_frame(&img, CAPTURE_THUMB_PX)));
+        }
+        Ok(img)
+    }
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+}
+
+/// A grey thumbnail of a linear frame (box-averaged, scaled to its maximum,
+/// sRGB-like gamma for the eye).
+pub fn thumb_of_frame(img: &ImageF32, edge: u32) -> Thumb {
+    let (w, h) = (img.width.max(1), img.height.max(1));
+    let scale = edge as f64 / w.max(h) as f64;
+    let tw = ((w as f64 * scale).round() as u32).clamp(1, edge);
+    let th = ((h as f64 * scale).round() as u32).clamp(1, edge);
+    let ch = img.channels.max(1) as usize;
+    let mut vals = vec![0f32; (tw * th) as usize];
+    for ty in 0..th {
+        for tx in 0..tw {
+            let (x0, x1) = (tx * w / tw, ((tx + 1) * w / tw).max(tx * w / tw + 1));
+            let (y0, y1) = (ty * h / th, ((ty + 1) * h / th).max(ty * h / th + 1));
+            let (mut sum, mut n) = (0f64, 0u32);
+            for y in y0..y1.min(img.height) {
+                for x in x0..x1.min(img.width) {
+                    let i = img.index(x, y);
+                    let px = img.data.get(i..i + ch).unwrap_or(&[]);
+                    sum += px.iter().map(|&v| v as f64).sum::<f64>() / ch as f64;
+                    n += 1;
+                }
+            }
+            vals[(ty * tw + tx) as usize] = if n > 0 { (sum / n as f64) as f32 } else { 0.0 };
+        }
+    }
+    let max = vals
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0f32, f32::max);
+    let rgb = vals
+        .iter()
+        .map(|&v| {
+            let t = if max > 0.0 && v.is_finite() {
+                (v / max).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let g = (t.powf(1.0 / 2.2) * 255.0).round() as u8;
+            [g, g, g]
+        })
+        .collect();
+    Thumb {
+        width: tw,
+        height: th,
+        rgb,
+    }
+}
+
+/// An RGBA view as a [`Thumb`] (alpha dropped).
+pub fn thumb_of_rgba(img: &RgbaImage) -> Thumb {
+    Thumb {
+        width: img.width(),
+        height: img.height(),
+        rgb: img.pixels().map(|p| [p[0], p[1], p[2]]).collect(),
+    }
+}
+
+/// The message of a panic payload.
+fn panic_text(payload: &Box<dyn std::any::Any + Send>) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "panic".to_string()
+    }
+}
+
+/// How many rendered pixels per displayed pixel, each way.
+const SUPERSAMPLE: u32 = 4;
+
+/// `img` box-averaged down to `w` × `h` (each output pixel the mean of the
+/// input pixels it covers; never upsamples).
+pub fn box_down(img: &RgbaImage, w: u32, h: u32) -> RgbaImage {
+    let (iw, ih) = img.dimensions();
+    if iw == 0 || ih == 0 || (w >= iw && h >= ih) {
+        return img.clone();
+    }
+    let (w, h) = (w.clamp(1, iw), h.clamp(1, ih));
+    RgbaImage::from_fn(w, h, |x, y| {
+        let (x0, x1) = (x * iw / w, ((x + 1) * iw / w).max(x * iw / w + 1));
+        let (y0, y1) = (y * ih / h, ((y + 1) * ih / h).max(y * ih / h + 1));
+        let mut sum = [0u32; 4];
+        for yy in y0..y1.min(ih) {
+            for xx in x0..x1.min(iw) {
+                let p = img.get_pixel(xx, yy);
+                for c in 0..4 {
+                    sum[c] += p[c] as u32;
+                }
+            }
+        }
+        let n = ((x1.min(iw) - x0) * (y1.min(ih) - y0)).max(1);
+        image::Rgba(sum.map(|v| ((v + n / 2) / n) as u8))
+    })
+}
+
+/// A stable seed for the virtual rig from a part id (FNV-1a), so the same
+/// part id scans the same placement.
+pub fn seed_of(part_id: &str) -> u64 {
+    part_id.bytes().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
+}
+
+fn stamp() -> String {
+    chrono::Utc::now().format("%Y%m%dT%H%M%S%.3fZ").to_string()
+}
+
+fn build_options(profile: &Profile) -> BuildOptions {
+    BuildOptions {
+        sample_type: profile.acquisition.sample_type,
+        resample: profile.acquisition.resample,
+        profile_name: profile.name.clone(),
+        extra_metadata: Default::default(),
+    }
+}
+
+enum ScanEnd {
+    Cancelled,
+    Failed(String),
+}
+
+/// Scan `part_id` on the virtual rig into `out`, reporting progress.
+fn scan_virtual(
+    profile: &Profile,
+    part_id: &str,
+    seed: u64,
+    defects: Vec<DefectSpec>,
+    out: &Path,
+    cancel: &AtomicBool,
+    tx: &Sender<JobMsg>,
+) -> Result<(), ScanEnd> {
+    let sim = SimRig::new(profile, part_id, seed, defects)
+        .map_err(|e| ScanEnd::Failed(format!("virtual rig: {e}")))?;
+    scan_from(&sim, profile, part_id, out, cancel, tx)
+}
+
+/// Build `out` from `rig` through a [`ProgressSource`].
+fn scan_from(
+    rig: &dyn FrameSource,
+    profile: &Profile,
+    part_id: &str,
+    out: &Path,
+    cancel: &AtomicBool,
+    tx: &Sender<JobMsg>,
+) -> Result<(), ScanEnd> {
+    let src = ProgressSource::new(rig, cancel, tx.clone());
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| ScanEnd::Failed(format!("cannot create {}: {e}", dir.display())))?;
+    }
+    match build_abtf(&src, &build_options(profile), out) {
+        Ok(_) => Ok(()),
+        Err(_) if cancel.load(Ordering::SeqCst) => Err(ScanEnd::Cancelled),
+        Err(e) => Err(ScanEnd::Failed(format!("scan of {part_id}: {e}"))),
+    }
+}
+
+/// Scan, compare, record: the whole inspection of one part.
+fn inspect(
+    paths: &StationPaths,
+    req: &InspectRequest,
+    cancel: &AtomicBool,
+    tx: &Sender<JobMsg>,
+) -> JobMsg {
+    let t0 = Instant::now();
+    let profile = match Profile::resolve(&req.profile) {
+        Ok(p) => p,
+        Err(e) => return JobMsg::InspectionFailed(format!("profile {}: {e}", req.profile)),
+    };
+    if let Err(e) = GoldenModel::open(&req.golden_dir) {
+        return JobMsg::InspectionFailed(format!("golden model: {e} (F4 to build one)"));
+    }
+    let name = format!(
+        "{}_{}",
+        crate::report::sanitize_component(&req.part_id),
+        stamp()
+    );
+    let scan_path = paths.work_dir.join("scans").join(format!("{name}.abtf"));
+    let compare_dir = paths.work_dir.join("compare").join(&name);
+    let scanned = match req.rig {
+        Rig::Virtual => {
+            let defects = req.defect.map(DefectSpec::new).into_iter().collect();
+            scan_virtual(
+                &profile,
+                &req.part_id,
+                seed_of(&req.part_id),
+                defects,
+                &scan_path,
+                cancel,
+                tx,
+            )
+        }
+        Rig::Folder => {
+            let dir = paths.capture_dir(&req.part_id);
+            match FolderRig::open(&dir, Some(&profile)) {
+                Ok(rig) => scan_from(&rig, &profile, &req.part_id, &scan_path, cancel, tx),
+                Err(e) => Err(ScanEnd::Failed(format!(
+                    "no capture of {} in {}: {e}",
+                    req.part_id,
+                    dir.display()
+                ))),
+            }
+        }
+    };
+    match scanned {
+        Ok(()) => {}
+        Err(ScanEnd::Cancelled) => return JobMsg::InspectionCancelled,
+        Err(ScanEnd::Failed(m)) => return JobMsg::InspectionFailed(m),
+    }
+    let _ = tx.send(JobMsg::Comparing);
+    let mut opts = CompareOptions::from_profile(&profile);
+    let flag = Arc::new(AtomicBool::new(false));
+    opts.cancel = Some(flag.clone());
+    // Forward the station's cancel to compare's own flag while it runs.
+    let done = AtomicBool::new(false);
+    let result = std::thread::scope(|s| {
+        s.spawn(|| {
+            while !done.load(Ordering::SeqCst) {
+                if cancel.load(Ordering::SeqCst) {
+                    flag.store(true, Ordering::SeqCst);
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        });
+        let r = compare(&req.golden_dir, &scan_path, &profile, &compare_dir, &opts);
+        done.store(true, Ordering::SeqCst);
+        r
+    });
+    let result = match result {
+        Ok(r) => r,
+        Err(e) => {
+            // No half-done inspection: the scan goes with it.
+            let _ = std::fs::remove_file(&scan_path);
+            if matches!(e, CompareError::Cancelled) {
+                return JobMsg::InspectionCancelled;
+            }
+            return JobMsg::InspectionFailed(format!("compare of {}: {e}", req.part_id));
+        }
+    };
+    let pass = result.verdict == Verdict::Pass;
+    // The lighting grid, from the situations compare scored.
+    let mut thetas: Vec<f64> = result.situations.iter().map(|s| s.theta_deg).collect();
+    let mut phis: Vec<f64> = result.situations.iter().map(|s| s.phi_deg).collect();
+    for v in [&mut thetas, &mut phis] {
+        v.sort_by(f64::total_cmp);
+        v.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
+    }
+    let defects = result
+        .defects
+        .iter()
+        .map(|d| {
+            let mut grid = vec![vec![0f32; phis.len()]; thetas.len()];
+            for s in &d.response {
+                let (it, ip) = (
+                    super::app::nearest(&thetas, s.theta_deg),
+                    super::app::nearest(&phis, s.phi_deg),
+                );
+                if let Some(c) = grid.get_mut(it).and_then(|r| r.get_mut(ip)) {
+                    *c = s.mean_abs_z;
+                }
+            }
+            super::app::DefectRow {
+                id: d.id,
+                class: d.class.name().to_string(),
+                area_mm2: d.area_mm2,
+                peak_score: d.peak_score,
+                theta_deg: d.theta_deg,
+                phi_deg: d.phi_deg,
+                response: grid,
+            }
+        })
+        .collect::<Vec<_>>();
+    let record = HistoryRecord {
+        id: 0,
+        part_id: req.part_id.clone(),
+        time_utc: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+        profile: profile.name.clone(),
+        golden: req.golden_dir.display().to_string(),
+        verdict: result.verdict.name().to_string(),
+        defect_count: defects.len() as u32,
+        report_path: String::new(),
+        compare_dir: compare_dir.display().to_string(),
+    };
+    let history_id = match History::open(&paths.db).and_then(|mut h| h.record(&record)) {
+        Ok(id) => Some(id),
+        Err(e) => {
+            let _ = tx.send(JobMsg::Note(
+                Level::Warn,
+                format!("not recorded in the history: {e}"),
+            ));
+            None
+        }
+    };
+    JobMsg::InspectionDone(Box::new(Outcome {
+        part_id: req.part_id.clone(),
+        pass,
+        defects,
+        compare_dir,
+        scan_path,
+        history_id,
+        thetas,
+        phis,
+        seconds: t0.elapsed().as_secs_f64(),
+        warnings: result.warnings.clone(),
+    }))
+}
+
+fn export(paths: &StationPaths, compare_dir: &Path, history_id: Option<i64>) -> JobMsg {
+    let opts = crate::report::ReportOptions {
+        reports_root: paths.reports_root.clone(),
+        ..Default::default()
+    };
+    match crate::report::write_report(compare_dir, None, &opts) {
+        Ok(r) => {
+            let note = match history_id {
+                Some(id) => History::open(&paths.db)
+                    .and_then(|mut h| h.set_report_path(id, &r.index_html.display().to_string()))
+                    .err()
+                    .map(|e| format!("report written, but not noted in the history: {e}")),
+                None => None,
+            };
+            JobMsg::ReportDone {
+                path: r.index_html,
+                note,
+            }
+        }
+        Err(e) => JobMsg::ReportFailed(e.to_string()),
+    }
+}
+
+fn golden_progress<'a>(
+    tx: &'a Sender<JobMsg>,
+    label: &'a str,
+) -> impl Fn(&GoldenProgress) + Sync + 'a {
+    let tx = Mutex::new(tx.clone());
+    move |p: &GoldenProgress| {
+        let (what, done, total) = match p {
+            GoldenProgress::RegistrationImages { done, total } => ("registering", *done, *total),
+            GoldenProgress::Registered { .. } => return,
+            GoldenProgress::Planes { done, total } => ("accumulating situations", *done, *total),
+            GoldenProgress::Committing => ("writing the model", 1, 1),
+        };
+        if let Ok(tx) = tx.lock() {
+            let _ = tx.send(JobMsg::GoldenProgress(GoldenJob {
+                label: format!("{label}: {what}"),
+                done,
+                total,
+            }));
+        }
+    }
+}
+
+/// Scan `count` good parts on the virtual rig and build a new golden
+/// model from them (replacing the station's model for the profile).
+fn build_new_golden(
+    paths: &StationPaths,
+    profile: &str,
+    golden_dir: &Path,
+    count: usize,
+    cancel: &Arc<AtomicBool>,
+    tx: &Sender<JobMsg>,
+) -> Result<String, String> {
+    let profile = Profile::resolve(profile).map_err(|e| format!("profile {profile}: {e}"))?;
+    let dir = paths.work_dir.join("golden-scans").join(stamp());
+    let mut parts = Vec::new();
+    let cleanup = |parts: &[PathBuf]| {
+        for p in parts {
+            let _ = std::fs::remove_file(p);
+        }
+        let _ = std::fs::remove_dir(&dir);
+    };
+    for k in 1..=count {
+        let part = format!("GOOD-REF-{k}");
+        let _ = tx.send(JobMsg::GoldenProgress(GoldenJob {
+            label: format!("scanning good part {k} of {count}"),
+            done: 0,
+            total: profile.situation_count(),
+        }));
+        let path = dir.join(format!("{part}.abtf"));
+        match scan_virtual(&profile, &part, k as u64, vec![], &path, cancel, tx) {
+            Ok(()) => parts.push(path),
+            Err(ScanEnd::Cancelled) => {
+                cleanup(&parts);
+                return Err("golden build cancelled; the model is unchanged".into());
+            }
+            Err(ScanEnd::Failed(m)) => {
+                cleanup(&parts);
+                return Err(m);
+            }
+        }
+    }
+    let mut opts = GoldenOptions::from_profile(&profile);
+    opts.replace = true;
+    opts.cancel = Some(cancel.clone());
+    let progress = golden_progress(tx, "building");
+    let r = build_golden_with_progress(&parts, golden_dir, &opts, &progress);
+    match r {
+        Ok(r) => Ok(format!(
+            "golden model built: {} parts in {:.1} s ({})",
+            r.part_count,
+            r.seconds,
+            golden_dir.display()
+        )),
+        Err(e) => {
+            cleanup(&parts);
+            Err(format!("golden model not built: {e}"))
+        }
+    }
+}
+
+fn extend(
+    profile: &str,
+    golden_dir: &Path,
+    scans: &[PathBuf],
+    cancel: &Arc<AtomicBool>,
+    tx: &Sender<JobMsg>,
+) -> Result<String, String> {
+    let profile = Profile::resolve(profile).map_err(|e| format!("profile {profile}: {e}"))?;
+    let mut opts = GoldenOptions::from_profile(&profile);
+    opts.cancel = Some(cancel.clone());
+    let progress = golden_progress(tx, "extending");
+    extend_golden_with_progress(golden_dir, scans, &opts, &progress)
+        .map(|r| {
+            format!(
+                "golden model extended: {} parts now ({} added)",
+                r.part_count,
+                r.added.len()
+            )
+        })
+        .map_err(|e| format!("golden model not extended: {e}"))
+}
+
+/// What the golden screen shows about the model at `dir`.
+pub fn golden_summary(dir: &Path) -> Result<GoldenSummary, String> {
+    if !dir.exists() {
+        return Err(format!("no golden model yet at {}", dir.display()));
+    }
+    let m = GoldenModel::open(dir).map_err(|e| e.to_string())?;
+    Ok(GoldenSummary {
+        parts: m.count(),
+        updated_utc: m.updated_utc().to_string(),
+        created_utc: m.created_utc().to_string(),
+        part_ids: m.parts().iter().map(|p| p.part_id.clone()).collect(),
+    })
+}
+
+/// The top camera on defect box (x, y, w, h) of a `fw` × `fh` frame: the
+/// box with a margin of half its size (at least 8 px each side), square,
+/// kept inside the frame (the framing of `Comparison::defect_crop`).
+pub fn zoom_region(x: u32, y: u32, w: u32, h: u32, fw: u32, fh: u32) -> crate::render::Camera {
+    let big = w.max(h) as f32;
+    let side = (2.0 * big).max(big + 16.0).min(fw.min(fh).max(1) as f32);
+    let (cx, cy) = (x as f32 + w as f32 * 0.5, y as f32 + h as f32 * 0.5);
+    let x0 = (cx - side * 0.5).clamp(0.0, (fw as f32 - side).max(0.0));
+    let y0 = (cy - side * 0.5).clamp(0.0, (fh as f32 - side).max(0.0));
+    let (fw, fh) = (fw.max(1) as f32, fh.max(1) as f32);
+    crate::render::Camera::TopRegion {
+        u0: x0 / fw,
+        v0: y0 / fh,
+        u1: ((x0 + side) / fw).min(1.0),
+        v1: ((y0 + side) / fh).min(1.0),
+    }
+}
+
+/// The render thread: owns the renderer and the open comparison; always
+/// renders the newest request, dropping any that piled up behind it.
+fn render_worker(rx: Receiver<RenderRequest>, tx: Sender<JobMsg>) {
+    use crate::render::scene::LightSet;
+    use crate::render::views::{Comparison, ViewOptions};
+    // The CPU reference renderer: thumbnails are tiny, and a GPU adapter's
+    // start-up (and its stderr notices) would only get in the way here.
+    let mut renderer = crate::render::Renderer::cpu();
+    let mut open: Option<(PathBuf, Comparison)> = None;
+    while let Ok(mut req) = rx.recv() {
+        while let Ok(newer) = rx.try_recv() {
+            req = newer;
+        }
+        let render = || -> Result<Views, String> {
+            if open
+                .as_ref()
+                .map(|(d, _)| d != &req.compare_dir)
+                .unwrap_or(true)
+            {
+                let c = Comparison::open(&req.compare_dir).map_err(|e| e.to_string())?;
+                open = Some((req.compare_dir.clone(), c));
+            }
+            let Some((_, cmp)) = open.as_mut() else {
+                return Err("no comparison open".into());
+            };
+            let lights = LightSet::directional(req.theta_deg, req.phi_deg);
+            // Shared by golden and sample: the comparison's exposure, raised
+            // by 1 / cos θ (at most 8×) so grazing lights, which bring less
+            // irradiance, still show the surface.
+            let cos = req.theta_deg.to_radians().cos().max(0.125) as f32;
+            // Rendered at SUPERSAMPLE × the cell size and box-averaged down:
+            // a 1-2 px scratch then still darkens or brightens its cells
+            // instead of falling between the samples.
+            let (tw, th) = (req.width_px.max(1), req.height_px.max(1));
+            let ss = SUPERSAMPLE.min(512 / tw.max(th)).max(1);
+            let mut vo = ViewOptions {
+                exposure: Some(cmp.exposure() / cos),
+                ..ViewOptions::top(tw * ss, th * ss)
+            };
+            if let Some(id) = req.zoom_defect {
+                let (w, h) = cmp.size();
+                if let Some(d) = cmp.defects().iter().find(|d| d.id == id) {
+                    vo.camera = zoom_region(d.x, d.y, d.width, d.height, w, h);
+                }
+            }
+            let g = cmp
+                .golden(&mut renderer, &lights, &vo)
+                .map_err(|e| e.to_string())?;
+            let s = cmp
+                .sample(&mut renderer, &lights, &vo)
+                .map_err(|e| e.to_string())?;
+            // The legend strip below the heatmap is unreadable at this size.
+            let dv = cmp
+                .difference_view(&mut renderer, &lights, &vo, None)
+                .map_err(|e| e.to_string())?;
+            let keep = dv.image.height().saturating_sub(dv.legend_rows).max(1);
+            let d = image::imageops::crop_imm(&dv.image, 0, 0, dv.image.width(), keep).to_image();
+            Ok(Views {
+                seq: req.seq,
+                golden: thumb_of_rgba(&box_down(&g, tw, th)),
+                sample: thumb_of_rgba(&box_down(&s, tw, th)),
+                difference: thumb_of_rgba(&box_down(&d, tw, th)),
+            })
+        };
+        let result =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(render)).unwrap_or_else(|p| {
+                // The comparison may be half updated: reopen it next time.
+                Err(format!("internal error: {}", panic_text(&p)))
+            });
+        if result.is_err() {
+            open = None;
+        }
+        let msg = match result {
+            Ok(v) => JobMsg::Views(Box::new(v)),
+            Err(message) => JobMsg::ViewsFailed {
+                seq: req.seq,
+                message,
+            },
+        };
+        if tx.send(msg).is_err() {
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_thumbnail_keeps_aspect_and_brightest_is_white() {
+        let mut img = ImageF32::new(40, 20, 1);
+        let i = img.index(39, 19);
+        img.data[i] = 2.0;
+        let t = thumb_of_frame(&img, 16);
+        assert_eq!((t.width, t.height), (16, 8));
+        assert_eq!(t.at(15, 7), [255; 3], "brightest block");
+        assert_eq!(t.at(0, 0), [0; 3]);
+    }
+
+    #[test]
+    fn zoom_region_is_square_and_inside_the_frame() {
+        let crate::render::Camera::TopRegion { u0, v0, u1, v1 } =
+            zoom_region(120, 2, 10, 4, 128, 128)
+        else {
+            panic!("expected a region");
+        };
+        assert!(
+            u0 >= 0.0 && v0 >= 0.0 && u1 <= 1.0 && v1 <= 1.0,
+            "{u0} {v0} {u1} {v1}"
+        );
+        assert!(((u1 - u0) - (v1 - v0)).abs() < 1e-6, "square");
+        assert!((u1 - u0) * 128.0 >= 26.0 - 1e-3, "box + 16 px margin");
+        assert!(
+            u0 * 128.0 <= 120.0 && u1 * 128.0 >= 128.0 - 1e-3,
+            "covers the box"
+        );
+    }
+
+    #[test]
+    fn box_down_averages_blocks() {
+        let img = RgbaImage::from_fn(4, 2, |x, _| {
+            if x % 2 == 0 {
+                image::Rgba([0, 0, 0, 255])
+            } else {
+                image::Rgba([200, 100, 50, 255])
+            }
+        });
+        let d = box_down(&img, 2, 1);
+        assert_eq!(d.dimensions(), (2, 1));
+        assert_eq!(
+            d.get_pixel(0, 0).0,
+            [100, 50, 25, 255],
+            "mean of a 2×2 block"
+        );
+        assert_eq!(box_down(&img, 8, 8).dimensions(), (4, 2), "never upsamples");
+    }
+
+    #[test]
+    fn seeds_are_stable_and_differ() {
+        assert_eq!(seed_of("A-1"), seed_of("A-1"));
+        assert_ne!(seed_of("A-1"), seed_of("A-2"));
+    }
+}

@@ -1,0 +1,838 @@
+//! Drawing: a pure function of the [`App`] state onto a ratatui frame.
+//!
+//! Layout, top to bottom (fits 80×24, grows with the terminal): a title bar
+//! with the run summary (always visible), three setting lines (profile,
+//! golden model, part id), the screen's body, a status line and the help
+//! bar. Images are drawn with half blocks (`▀`, foreground = upper pixel,
+//! background = lower pixel), which every terminal with colour shows.
+
+use super::app::{
+    App, Level, Outcome, Phase, ReportState, ResultState, ScanState, Screen, Stage, Thumb,
+};
+use ratatui::Frame;
+use ratatui::buffer::Buffer;
+use ratatui::layout::{Constraint, Layout, Rect};
+use ratatui::style::{Color, Modifier, Style};
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{Gauge, Paragraph, Widget, Wrap};
+
+/// Width of the result screen's left column (defect list, light, report).
+pub const LEFT_COLS: u16 = 36;
+/// Rows outside the body: title, three settings, a rule, status, help.
+pub const CHROME_ROWS: u16 = 7;
+/// Rows of the PASS/FAIL banner.
+pub const BANNER_ROWS: u16 = 3;
+
+const PASS_BG: Color = Color::Rgb(0, 135, 0);
+const FAIL_BG: Color = Color::Rgb(190, 0, 0);
+
+/// Draw the whole station.
+pub fn draw(f: &mut Frame, app: &App) {
+    let area = f.area();
+    // A long message (a history error names its file) gets a second row.
+    let status_rows = match &app.status {
+        Some((_, m)) if m.chars().count() + 1 > area.width as usize => 2,
+        _ => 1,
+    };
+    let [title, settings, rule, body, status, help] = Layout::vertical([
+        Constraint::Length(1),
+        Constraint::Length(3),
+        Constraint::Length(1),
+        Constraint::Min(0),
+        Constraint::Length(status_rows),
+        Constraint::Length(1),
+    ])
+    .areas(area);
+    draw_title(f, app, title);
+    draw_settings(f, app, settings);
+    f.render_widget(
+        Paragraph::new("─".repeat(rule.width as usize)).style(Style::new().fg(Color::DarkGray)),
+        rule,
+    );
+    match app.screen {
+        Screen::Station => match &app.phase {
+            Phase::Idle => draw_idle(f, app, body),
+            Phase::Scanning(s) => draw_scanning(f, s, body),
+            Phase::Result(r) => draw_result(f, r, body),
+        },
+        Screen::Golden => draw_golden(f, app, body),
+        Screen::History => draw_history(f, app, body),
+    }
+    draw_status(f, app, status);
+    draw_help(f, app, help);
+}
+
+fn draw_title(f: &mut Frame, app: &App, area: Rect) {
+    let screen = match app.screen {
+        Screen::Station => "station",
+        Screen::Golden => "golden model",
+        Screen::History => "history",
+    };
+    let run = format!(
+        "run: {} parts · {} pass · {} fail ",
+        app.run.count, app.run.passed, app.run.failed
+    );
+    let left = format!(" abtf-inspect · {screen}");
+    let pad = (area.width as usize).saturating_sub(left.chars().count() + run.chars().count());
+    let line = Line::from(vec![
+        Span::styled(left, Style::new().add_modifier(Modifier::BOLD)),
+        Span::raw(" ".repeat(pad)),
+        Span::raw(run),
+    ]);
+    f.render_widget(
+        Paragraph::new(line).style(Style::new().bg(Color::Blue).fg(Color::White)),
+        area,
+    );
+}
+
+fn key_style() -> Style {
+    Style::new().fg(Color::Black).bg(Color::Gray)
+}
+
+fn draw_settings(f: &mut Frame, app: &App, area: Rect) {
+    let label = |s: &'static str| Span::styled(s, Style::new().fg(Color::DarkGray));
+    let defect = match app.rig {
+        super::app::Rig::Virtual => app.defect.map(|d| d.name()).unwrap_or("none"),
+        super::app::Rig::Folder => "-",
+    };
+    let golden = match (&app.golden.summary, &app.golden.missing) {
+        (Some(g), _) => Span::raw(format!(
+            "{} parts, updated {}",
+            g.parts,
+            short_time(&g.updated_utc)
+        )),
+        (None, Some(_)) => Span::styled(
+            "none yet: F4, then B to build",
+            Style::new().fg(Color::Yellow),
+        ),
+        (None, None) => Span::raw("…"),
+    };
+    let cursor = if app.screen == Screen::Station && !app.busy() {
+        Span::styled("█", Style::new().add_modifier(Modifier::SLOW_BLINK))
+    } else {
+        Span::raw("")
+    };
+    let lines = vec![
+        Line::from(vec![
+            label(" Profile "),
+            Span::styled(
+                app.profile_name(),
+                Style::new().add_modifier(Modifier::BOLD),
+            ),
+            label("   Rig "),
+            Span::raw(app.rig.name()),
+            label("   Defect on virtual part "),
+            Span::raw(defect),
+        ]),
+        Line::from(vec![label(" Golden  "), golden]),
+        Line::from(vec![
+            label(" Part id "),
+            Span::styled(
+                app.part_input.clone(),
+                Style::new().add_modifier(Modifier::BOLD),
+            ),
+            cursor,
+        ]),
+    ];
+    f.render_widget(Paragraph::new(lines), area);
+}
+
+/// "2026-12-13T14:00:00Z" → "2026-12-13 14:00 UTC".
+fn short_time(t: &str) -> String {
+    match (t.get(..10), t.get(11..16)) {
+        (Some(d), Some(hm)) => format!("{d} {hm} UTC"),
+        _ => t.to_string(),
+    }
+}
+
+fn draw_idle(f: &mut Frame, app: &App, area: Rect) {
+    let mut lines = vec![
+        Line::raw(""),
+        Line::from(Span::styled(
+            " Type the part id (or scan its barcode) and press Enter.",
+            Style::new().add_modifier(Modifier::BOLD),
+        )),
+        match app.rig {
+            super::app::Rig::Virtual => {
+                Line::raw(" The virtual rig scans the part under every lighting situation,")
+            }
+            super::app::Rig::Folder => Line::raw(format!(
+                " Its capture folder {}/<part id>/ is built,",
+                app.paths.inbox.display()
+            )),
+        },
+        Line::raw(" then it is compared with the golden model: PASS or FAIL."),
+        Line::raw(""),
+        Line::raw(" F3 chooses a defect the virtual rig puts on the next part;"),
+        Line::raw(" F8 switches between the virtual rig and capture folders."),
+    ];
+    if app.golden.summary.is_none() {
+        lines.push(Line::raw(""));
+        lines.push(Line::from(Span::styled(
+            format!(
+                " No golden model for profile {} yet: press F4, then B.",
+                app.profile_name()
+            ),
+            Style::new().fg(Color::Yellow),
+        )));
+    }
+    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
+}
+
+fn draw_scanning(f: &mut Frame, s: &ScanState, area: Rect) {
+    let thumb_cols = (area.width / 3).min(2 * area.height.saturating_sub(1));
+    let [left, right] =
+        Layout::horizontal([Constraint::Min(20), Constraint::Length(thumb_cols)]).areas(area);
+    let stage = match s.stage {
+        Stage::Scanning => "scanning",
+        Stage::Comparing => "comparing with the golden model",
+        Stage::Cancelling => "cancelling…",
+    };
+    let ratio = if s.total > 0 {
+        (s.done as f64 / s.total as f64).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let rate = match (s.rate(), s.eta_s()) {
+        (Some(r), Some(eta)) if s.done < s.total => format!(" · {r:.0} /s · ETA {eta:.1} s"),
+        (Some(r), _) => format!(" · {r:.0} /s"),
+        _ => String::new(),
+    };
+    let rows = Layout::vertical([
+        Constraint::Length(1),
+        Constraint::Length(1),
+        Constraint::Length(1),
+        Constraint::Length(1),
+        Constraint::Length(1),
+        Constraint::Min(0),
+    ])
+    .split(left);
+    f.render_widget(
+        Paragraph::new(Line::from(vec![
+            Span::raw(" Part "),
+            Span::styled(s.part_id.clone(), Style::new().add_modifier(Modifier::BOLD)),
+            Span::raw(format!(": {stage}")),
+        ])),
+        rows[1],
+    );
+    f.render_widget(
+        Gauge::default()
+            .gauge_style(Style::new().fg(Color::Cyan).bg(Color::Black))
+            .ratio(ratio)
+            .label(format!("{}/{}", s.done, s.total)),
+        rows[2].inner(ratatui::layout::Margin::new(1, 0)),
+    );
+    f.render_widget(
+        Paragraph::new(format!(
+            " lighting situations {} of {}{rate}",
+            s.done, s.total
+        )),
+        rows[3],
+    );
+    f.render_widget(
+        Paragraph::new(" Esc cancels; nothing half-written is left behind.")
+            .style(Style::new().fg(Color::DarkGray)),
+        rows[4],
+    );
+    if right.width > 2 && right.height > 1 {
+        let [label, img] =
+            Layout::vertical([Constraint::Length(1), Constraint::Min(1)]).areas(right);
+        f.render_widget(Paragraph::new("latest capture"), label);
+        if let Some(t) = &s.thumb {
+            f.render_widget(HalfBlocks(t), img);
+        }
+    }
+}
+
+fn verdict_banner(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'static> {
+    let (word, bg) = if o.pass {
+        ("✔  P A S S", PASS_BG)
+    } else {
+        ("✘  F A I L", FAIL_BG)
+    };
+    let defects = match o.defects.len() {
+        0 => "no defects".to_string(),
+        1 => "1 defect".to_string(),
+        n => format!("{n} defects"),
+    };
+    let report = match report {
+        None => "F6 exports the report".to_string(),
+        Some(ReportState::Writing) => "writing the report…".to_string(),
+        Some(ReportState::Done(p)) => format!("report: {}", p.display()),
+        Some(ReportState::Failed(_)) => "report failed (see below); F6 retries".to_string(),
+    };
+    Paragraph::new(vec![
+        Line::from(Span::styled(
+            word,
+            Style::new().add_modifier(Modifier::BOLD),
+        )),
+        Line::raw(format!(
+            "part {} · {defects} · {:.1} s",
+            o.part_id, o.seconds
+        )),
+        Line::raw(report),
+    ])
+    .alignment(ratatui::layout::Alignment::Center)
+    .style(Style::new().bg(bg).fg(Color::White))
+}
+
+fn draw_result(f: &mut Frame, r: &ResultState, area: Rect) {
+    let [banner, rest] =
+        Layout::vertical([Constraint::Length(BANNER_ROWS), Constraint::Min(0)]).areas(area);
+    f.render_widget(verdict_banner(&r.outcome, r.report.as_ref()), banner);
+    let [left, _, right] = Layout::horizontal([
+        Constraint::Length(LEFT_COLS),
+        Constraint::Length(2),
+        Constraint::Min(0),
+    ])
+    .areas(rest);
+    draw_defects(f, r, left);
+    draw_views(f, r, right);
+}
+
+fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
+    let o = &r.outcome;
+    let mut lines = vec![Line::from(Span::styled(
+        format!(" Defects ({})", o.defects.len()),
+        Style::new().add_modifier(Modifier::BOLD | Modifier::UNDERLINED),
+    ))];
+    if o.defects.is_empty() {
+        lines.push(Line::raw(" none found"));
+    }
+    // Keep the selected defect in view.
+    let room = area.height.saturating_sub(4).max(1) as usize;
+    let first = r.selected.saturating_sub(room.saturating_sub(1));
+    for (i, d) in o.defects.iter().enumerate().skip(first).take(room) {
+        let sel = i == r.selected;
+        let text = format!(
+            "{}#{} {:<8}{:>6.2}mm² {:>5.1} θ{:.0}φ{:.0}",
+            if sel { "▶" } else { " " },
+            d.id,
+            d.class,
+            d.area_mm2,
+            d.peak_score,
+            d.theta_deg,
+            d.phi_deg
+        );
+        let style = if sel {
+            Style::new().add_modifier(Modifier::REVERSED)
+        } else {
+            Style::new()
+        };
+        lines.push(Line::from(Span::styled(text, style)));
+    }
+    let (t, p) = r.light;
+    if let (Some(th), Some(ph)) = (o.thetas.get(t), o.phis.get(p)) {
+        let zoom = if !r.whole_part && !o.defects.is_empty() {
+            " · zoom"
+        } else {
+            ""
+        };
+        lines.push(Line::raw(format!(" light θ {th:.1}° φ {ph:.1}°{zoom}")));
+    }
+    if let Some(ReportState::Failed(e)) = &r.report {
+        lines.push(Line::from(Span::styled(
+            format!(" report: {e}"),
+            Style::new().fg(Color::Red),
+        )));
+    }
+    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
+}
+
+fn draw_views(f: &mut Frame, r: &ResultState, area: Rect) {
+    if area.width < 6 || area.height < 3 {
+        return;
+    }
+    let (side, _) = super::app::view_px((
+        area.width + LEFT_COLS + 2,
+        area.height + CHROME_ROWS + BANNER_ROWS,
+    ));
+    let view_rows = (side as u16).div_ceil(2).min(area.height.saturating_sub(1));
+    let [labels, images, rest] = Layout::vertical([
+        Constraint::Length(1),
+        Constraint::Length(view_rows),
+        Constraint::Min(0),
+    ])
+    .areas(area);
+    let cols = Layout::horizontal([
+        Constraint::Length(side as u16),
+        Constraint::Length(1),
+        Constraint::Length(side as u16),
+        Constraint::Length(1),
+        Constraint::Length(side as u16),
+        Constraint::Min(0),
+    ])
+    .split(images);
+    let lcols = Layout::horizontal([
+        Constraint::Length(side as u16),
+        Constraint::Length(1),
+        Constraint::Length(side as u16),
+        Constraint::Length(1),
+        Constraint::Length(side as u16),
+        Constraint::Min(0),
+    ])
+    .split(labels);
+    for (i, name) in ["golden", "sample", "difference"].iter().enumerate() {
+        f.render_widget(
+            Paragraph::new(*name).style(Style::new().fg(Color::DarkGray)),
+            lcols[2 * i],
+        );
+    }
+    match (&r.views, &r.view_error) {
+        (_, Some(e)) => f.render_widget(
+            Paragraph::new(format!("views: {e}"))
+                .style(Style::new().fg(Color::Red))
+                .wrap(Wrap { trim: true }),
+            images,
+        ),
+        (Some(v), None) => {
+            f.render_widget(HalfBlocks(&v.golden), cols[0]);
+            f.render_widget(HalfBlocks(&v.sample), cols[2]);
+            f.render_widget(HalfBlocks(&v.difference), cols[4]);
+        }
+        (None, None) => f.render_widget(Paragraph::new("rendering…"), images),
+    }
+    if rest.height >= 2 {
+        let [label, grid] =
+            Layout::vertical([Constraint::Length(1), Constraint::Min(1)]).areas(rest);
+        match r.outcome.defects.get(r.selected) {
+            Some(d) => {
+                f.render_widget(
+                    Paragraph::new(format!("#{} response θ↓ × φ→ (× = light)", d.id))
+                        .style(Style::new().fg(Color::DarkGray)),
+                    label,
+                );
+                f.render_widget(
+                    HeatGrid {
+                        values: &d.response,
+                        cursor: r.light,
+                    },
+                    grid,
+                );
+            }
+            None => f.render_widget(
+                Paragraph::new("←→ φ, PgUp/PgDn θ change the light")
+                    .style(Style::new().fg(Color::DarkGray)),
+                label,
+            ),
+        }
+    }
+}
+
+fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
+    let mut lines = vec![
+        Line::raw(""),
+        Line::from(vec![
+            Span::raw(" Folder   "),
+            Span::raw(app.golden_dir().display().to_string()),
+        ]),
+    ];
+    match (&app.golden.summary, &app.golden.missing) {
+        (Some(g), _) => {
+            lines.push(Line::from(vec![
+                Span::raw(" Parts    "),
+                Span::styled(
+                    g.parts.to_string(),
+                    Style::new().add_modifier(Modifier::BOLD),
+                ),
+                Span::raw(format!(
+                    "   updated {}   created {}",
+                    short_time(&g.updated_utc),
+                    short_time(&g.created_utc)
+                )),
+            ]));
+            lines.push(Line::raw(format!(" Holds    {}", g.part_ids.join(", "))));
+        }
+        (None, Some(m)) => lines.push(Line::from(Span::styled(
+            format!(" {m}"),
+            Style::new().fg(Color::Yellow),
+        ))),
+        (None, None) => lines.push(Line::raw(" reading…")),
+    }
+    lines.push(Line::raw(""));
+    lines.push(Line::from(vec![
+        Span::styled(" B ", key_style()),
+        Span::raw(format!(
+            " build a new model from {} good parts scanned now",
+            super::app::GOLDEN_BUILD_PARTS
+        )),
+    ]));
+    lines.push(Line::from(vec![
+        Span::styled(" E ", key_style()),
+        Span::raw(format!(
+            " extend it with the {} parts that passed in this run",
+            app.passed_scans.len()
+        )),
+    ]));
+    lines.push(Line::raw("     (F7 on a result adds that one part)"));
+    let n = lines.len() as u16;
+    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
+    if let Some(j) = &app.golden.job {
+        let y = area.y + n + 1;
+        if y + 2 <= area.y + area.height {
+            let label_area = Rect::new(area.x, y, area.width, 1);
+            let gauge_area = Rect::new(area.x + 1, y + 1, area.width.saturating_sub(2), 1);
+            f.render_widget(
+                Paragraph::new(format!(" {} (Esc cancels)", j.label)),
+                label_area,
+            );
+            let ratio = if j.total > 0 {
+                (j.done as f64 / j.total as f64).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            f.render_widget(
+                Gauge::default()
+                    .gauge_style(Style::new().fg(Color::Yellow).bg(Color::Black))
+                    .ratio(ratio)
+                    .label(format!("{}/{}", j.done, j.total)),
+                gauge_area,
+            );
+        }
+    }
+}
+
+fn draw_history(f: &mut Frame, app: &App, area: Rect) {
+    let h = &app.history;
+    let visible = h.visible();
+    let mut lines = vec![Line::from(vec![
+        Span::raw(" Filter "),
+        Span::styled(h.filter.clone(), Style::new().add_modifier(Modifier::BOLD)),
+        Span::styled("█", Style::new().add_modifier(Modifier::SLOW_BLINK)),
+        Span::styled(
+            format!("   {} of {} inspections", visible.len(), h.rows.len()),
+            Style::new().fg(Color::DarkGray),
+        ),
+    ])];
+    if let Some(e) = &h.error {
+        lines.push(Line::from(Span::styled(
+            format!(" {e}"),
+            Style::new().fg(Color::Red),
+        )));
+    } else if h.loading {
+        lines.push(Line::raw(" loading…"));
+    }
+    lines.push(Line::from(Span::styled(
+        format!(
+            " {:<17} {:<16} {:<8} {:<4} {:>3}  report",
+            "time (UTC)", "part", "profile", "res.", "def"
+        ),
+        Style::new().add_modifier(Modifier::UNDERLINED),
+    )));
+    let room = area.height.saturating_sub(lines.len() as u16 + 2).max(1) as usize;
+    let first = h.selected.saturating_sub(room.saturating_sub(1));
+    for (i, r) in visible.iter().enumerate().skip(first).take(room) {
+        let verdict_style = if r.verdict == "pass" {
+            Style::new().fg(Color::Green)
+        } else {
+            Style::new().fg(Color::Red).add_modifier(Modifier::BOLD)
+        };
+        let mut base = Style::new();
+        if i == h.selected {
+            base = base.add_modifier(Modifier::REVERSED);
+        }
+        let time = short_time(&r.time_utc).trim_end_matches(" UTC").to_string();
+        lines.push(Line::from(vec![
+            Span::styled(
+                format!(
+                    " {:<17} {:<16} {:<8} ",
+                    time,
+                    clip(&r.part_id, 16),
+                    clip(&r.profile, 8)
+                ),
+                base,
+            ),
+            Span::styled(
+                format!("{:<4}", r.verdict.to_uppercase()),
+                verdict_style.patch(base),
+            ),
+            Span::styled(
+                format!(
+                    " {:>3}  {}",
+                    r.defect_count,
+                    if r.report_path.is_empty() { "-" } else { "yes" }
+                ),
+                base,
+            ),
+        ]));
+    }
+    if let Some(r) = visible.get(h.selected) {
+        lines.push(Line::raw(""));
+        let report = if r.report_path.is_empty() {
+            "not exported".to_string()
+        } else {
+            r.report_path.clone()
+        };
+        lines.push(Line::from(Span::styled(
+            format!(" report: {report}"),
+            Style::new().fg(Color::DarkGray),
+        )));
+    }
+    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
+}
+
+fn clip(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        let mut t: String = s.chars().take(n.saturating_sub(1)).collect();
+        t.push('…');
+        t
+    }
+}
+
+fn draw_status(f: &mut Frame, app: &App, area: Rect) {
+    let Some((level, msg)) = &app.status else {
+        return;
+    };
+    let style = match level {
+        Level::Info => Style::new().fg(Color::Cyan),
+        Level::Warn => Style::new().fg(Color::Yellow),
+        Level::Error => Style::new().fg(Color::Red).add_modifier(Modifier::BOLD),
+    };
+    f.render_widget(
+        Paragraph::new(format!(" {msg}"))
+            .style(style)
+            .wrap(Wrap { trim: false }),
+        area,
+    );
+}
+
+/// The keys that work now, most important first (cut at the width).
+pub fn help_keys(app: &App) -> Vec<(&'static str, &'static str)> {
+    match app.screen {
+        Screen::Station => match &app.phase {
+            Phase::Scanning(_) => vec![("Esc", "cancel scan"), ("^C", "quit")],
+            Phase::Result(_) => vec![
+                ("id⏎", "next"),
+                ("↑↓", "defect"),
+                ("←→PgUp/Dn", "light"),
+                ("Tab", "zoom"),
+                ("F6", "report"),
+                ("F7", "+golden"),
+                ("^C", "quit"),
+                ("F5", "history"),
+                ("F4", "golden"),
+            ],
+            Phase::Idle => vec![
+                ("Enter", "scan"),
+                ("F2", "profile"),
+                ("F3", "defect"),
+                ("F4", "golden"),
+                ("F5", "history"),
+                ("F8", "rig"),
+                ("^C", "quit"),
+            ],
+        },
+        Screen::Golden => vec![
+            ("B", "build"),
+            ("E", "extend"),
+            ("Esc", "back/cancel"),
+            ("F5", "history"),
+            ("^C", "quit"),
+        ],
+        Screen::History => vec![
+            ("type", "filter"),
+            ("↑↓", "select"),
+            ("Esc", "clear/back"),
+            ("F4", "golden"),
+            ("^C", "quit"),
+        ],
+    }
+}
+
+fn draw_help(f: &mut Frame, app: &App, area: Rect) {
+    let mut spans = Vec::new();
+    let mut used = 0usize;
+    for (k, label) in help_keys(app) {
+        let w = k.chars().count() + label.chars().count() + 2;
+        if used + w > area.width as usize {
+            break;
+        }
+        spans.push(Span::styled(k, key_style()));
+        spans.push(Span::raw(format!(" {label} ")));
+        used += w;
+    }
+    f.render_widget(Paragraph::new(Line::from(spans)), area);
+}
+
+/// An image drawn with half blocks, fitted into the area (aspect kept,
+/// nearest pixel), top-left aligned.
+pub struct HalfBlocks<'a>(pub &'a Thumb);
+
+impl Widget for HalfBlocks<'_> {
+    fn render(self, area: Rect, buf: &mut Buffer) {
+        let t = self.0;
+        if area.width == 0 || area.height == 0 || t.width == 0 || t.height == 0 {
+            return;
+        }
+        // Target pixels: width cols × 2·height rows; square pixels.
+        let (aw, ah) = (area.width as f64, 2.0 * area.height as f64);
+        let scale = (aw / t.width as f64).min(ah / t.height as f64);
+        let w = ((t.width as f64 * scale).floor() as u16).clamp(1, area.width);
+        let h_px = ((t.height as f64 * scale).floor() as u32).max(1);
+        let rows = (h_px as u16).div_ceil(2).min(area.height);
+        let px = |x: u16, y: u32| {
+            let sx = (x as f64 / scale) as u32;
+            let sy = (y as f64 / scale) as u32;
+            let [r, g, b] = t.at(sx.min(t.width - 1), sy.min(t.height - 1));
+            Color::Rgb(r, g, b)
+        };
+        for row in 0..rows {
+            for col in 0..w {
+                let top = px(col, 2 * row as u32);
+                let bottom = if 2 * row as u32 + 1 < h_px {
+                    px(col, 2 * row as u32 + 1)
+                } else {
+                    Color::Reset
+                };
+                if let Some(c) = buf.cell_mut((area.x + col, area.y + row)) {
+                    c.set_symbol("▀").set_fg(top).set_bg(bottom);
+                }
+            }
+        }
+    }
+}
+
+/// Colour of a response value `t` in [0, 1]: black → red → yellow → white.
+pub fn heat_color(t: f32) -> Color {
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let ch = |a: f32| (a.clamp(0.0, 1.0) * 255.0).round() as u8;
+    Color::Rgb(ch(3.0 * t), ch(3.0 * t - 1.0), ch(3.0 * t - 2.0))
+}
+
+/// A θ × φ grid of a defect's response: θ down (two per row, half
+/// blocks), φ across; the cell of the current light is marked `×`.
+pub struct HeatGrid<'a> {
+    /// `values[θ][φ]`.
+    pub values: &'a [Vec<f32>],
+    /// (θ index, φ index) of the light.
+    pub cursor: (usize, usize),
+}
+
+impl Widget for HeatGrid<'_> {
+    fn render(self, area: Rect, buf: &mut Buffer) {
+        let nt = self.values.len();
+        let np = self.values.iter().map(Vec::len).max().unwrap_or(0);
+        if nt == 0 || np == 0 || area.width == 0 || area.height == 0 {
+            return;
+        }
+        let max = self
+            .values
+            .iter()
+            .flatten()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0f32, f32::max);
+        let cell_w = (area.width as usize / np).clamp(1, 3) as u16;
+        let cols = (area.width / cell_w).min(np as u16);
+        let rows = (nt as u16).div_ceil(2).min(area.height);
+        let px_rows = 2 * rows as usize;
+        // Pixel row → θ index, column → φ index (nearest when downsampled).
+        let theta_of = |r: usize| (r * nt / px_rows).min(nt - 1);
+        let phi_of = |c: usize| (c * np / cols as usize).min(np - 1);
+        let val = |it: usize, ip: usize| {
+            let v = self
+                .values
+                .get(it)
+                .and_then(|r| r.get(ip))
+                .copied()
+                .unwrap_or(0.0);
+            if max > 0.0 { v / max } else { 0.0 }
+        };
+        for row in 0..rows as usize {
+            for col in 0..cols as usize {
+                let ip = phi_of(col);
+                let (ta, tb) = (theta_of(2 * row), theta_of(2 * row + 1));
+                let top = heat_color(val(ta, ip));
+                let bottom = if 2 * row + 1 < px_rows && 2 * row + 1 < 2 * nt {
+                    heat_color(val(tb, ip))
+                } else {
+                    Color::Reset
+                };
+                let is_cursor = ip == self.cursor.1 && (ta == self.cursor.0 || tb == self.cursor.0);
+                for k in 0..cell_w {
+                    let x = area.x + col as u16 * cell_w + k;
+                    if let Some(c) = buf.cell_mut((x, area.y + row as u16)) {
+                        if is_cursor {
+                            let bg = if ta == self.cursor.0 { top } else { bottom };
+                            c.set_symbol("×").set_fg(Color::Cyan).set_bg(bg);
+                        } else {
+                            c.set_symbol("▀").set_fg(top).set_bg(bottom);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_blocks_put_upper_pixel_in_fg_and_lower_in_bg() {
+        let t = Thumb {
+            width: 2,
+            height: 2,
+            rgb: vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]],
+        };
+        let mut buf = Buffer::empty(Rect::new(0, 0, 2, 1));
+        HalfBlocks(&t).render(Rect::new(0, 0, 2, 1), &mut buf);
+        let c = &buf[(0, 0)];
+        assert_eq!(c.symbol(), "▀");
+        assert_eq!(
+            (c.fg, c.bg),
+            (Color::Rgb(255, 0, 0), Color::Rgb(0, 0, 255)),
+            "cell (0,0)"
+        );
+        let c = &buf[(1, 0)];
+        assert_eq!(
+            (c.fg, c.bg),
+            (Color::Rgb(0, 255, 0), Color::Rgb(9, 9, 9)),
+            "cell (1,0)"
+        );
+    }
+
+    #[test]
+    fn heat_grid_marks_the_light_and_scales_to_max() {
+        let values = vec![vec![0.0, 1.0], vec![2.0, 4.0]];
+        let mut buf = Buffer::empty(Rect::new(0, 0, 4, 1));
+        HeatGrid {
+            values: &values,
+            cursor: (0, 0),
+        }
+        .render(Rect::new(0, 0, 4, 1), &mut buf);
+        assert_eq!(buf[(0, 0)].symbol(), "×", "cursor at θ0 φ0");
+        let c = &buf[(2, 0)];
+        assert_eq!(c.symbol(), "▀");
+        assert_eq!(c.bg, heat_color(1.0), "θ1 φ1 is the maximum");
+        assert_eq!(c.fg, heat_color(0.25), "θ0 φ1 = 1/4 of the maximum");
+    }
+
+    #[test]
+    fn widgets_survive_tiny_and_empty_areas() {
+        let t = Thumb {
+            width: 0,
+            height: 0,
+            rgb: vec![],
+        };
+        let mut buf = Buffer::empty(Rect::new(0, 0, 1, 1));
+        HalfBlocks(&t).render(Rect::new(0, 0, 1, 1), &mut buf);
+        HeatGrid {
+            values: &[],
+            cursor: (3, 3),
+        }
+        .render(Rect::new(0, 0, 1, 1), &mut buf);
+        HeatGrid {
+            values: &[vec![1.0]],
+            cursor: (0, 0),
+        }
+        .render(Rect::new(0, 0, 0, 0), &mut buf);
+    }
+}
