@@ -80,12 +80,82 @@ impl EventSource for CrosstermEvents {
                 Err(e)
             }
         };
+        // A closed terminal (tmux killed, ssh dropped) makes crossterm's poll
+        // spin on end-of-file forever, holding a core; check the tty first
+        // and quit like on SIGHUP.
+        let hung_up = || {
+            SIGNALLED.store(true, Ordering::SeqCst);
+            Ok(None)
+        };
+        if matches!(terminal_state(Duration::ZERO), TtyState::HungUp) {
+            return hung_up();
+        }
+        // Events crossterm has already read and queued (several keys in one
+        // read) come first: the tty has nothing new for them.
+        match ct::poll(Duration::ZERO) {
+            Ok(true) => return ct::read().map(Some).or_else(interrupted),
+            Ok(false) => {}
+            Err(e) => return interrupted(e),
+        }
+        let timeout = match terminal_state(timeout) {
+            TtyState::HungUp => return hung_up(),
+            TtyState::Ready => Duration::ZERO,
+            TtyState::Idle => return Ok(None),
+            TtyState::Unknown => timeout,
+        };
         match ct::poll(timeout) {
             Ok(true) => ct::read().map(Some).or_else(interrupted),
             Ok(false) => Ok(None),
             Err(e) => interrupted(e),
         }
     }
+}
+
+/// What the controlling terminal (standard input) has for us.
+enum TtyState {
+    /// Input is waiting.
+    Ready,
+    /// Nothing arrived within the timeout.
+    Idle,
+    /// The terminal is gone.
+    HungUp,
+    /// Standard input is not a terminal (crossterm reads /dev/tty itself).
+    Unknown,
+}
+
+/// Wait up to `timeout` for input on standard input, noticing a hang-up.
+#[cfg(unix)]
+fn terminal_state(timeout: Duration) -> TtyState {
+    // SAFETY: isatty and poll on fd 0 with a valid, local pollfd.
+    unsafe {
+        if libc::isatty(0) != 1 {
+            return TtyState::Unknown;
+        }
+        let mut fds = libc::pollfd {
+            fd: 0,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
+        let r = libc::poll(&mut fds, 1, ms);
+        if r < 0 {
+            // EINTR (a signal, a resize): let crossterm look.
+            return TtyState::Ready;
+        }
+        if fds.revents & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0 {
+            return TtyState::HungUp;
+        }
+        if r > 0 {
+            TtyState::Ready
+        } else {
+            TtyState::Idle
+        }
+    }
+}
+
+#[cfg(not(unix))]
+fn terminal_state(_: Duration) -> TtyState {
+    TtyState::Unknown
 }
 
 /// The event loop over any ratatui backend: draw, drain job messages, wait
