@@ -437,8 +437,8 @@ fn end_to_end_in_tmux() {
     let files = report_files(&reports);
     assert_eq!(
         files.len(),
-        1,
-        "one exported report in {}: {files:?}",
+        2,
+        "a report per inspection in {}: {files:?}",
         reports.display()
     );
     let out = Command::new(bin)
@@ -456,7 +456,10 @@ fn end_to_end_in_tmux() {
         "{fail}"
     );
     let pass = lines.iter().find(|l| l.contains("E2E-2")).unwrap();
-    assert!(pass.contains(",pass,0,"), "{pass}");
+    assert!(
+        pass.contains(",pass,0,") && pass.contains("index.html"),
+        "{pass}"
+    );
     // Nothing half-written: no temporary files left in the station's folders.
     for sub in ["station/scans", "station/compare"] {
         for e in std::fs::read_dir(reports.join(sub)).unwrap() {

@@ -646,8 +646,14 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                 app.set_status(Level::Warn, "no result to export yet");
                 return vec![];
             };
-            if r.report == Some(ReportState::Writing) {
-                return vec![];
+            match &r.report {
+                Some(ReportState::Writing) => return vec![],
+                Some(ReportState::Done(path)) => {
+                    let msg = format!("report written: {}", path.display());
+                    app.set_status(Level::Info, msg);
+                    return vec![];
+                }
+                _ => {}
             }
             r.report = Some(ReportState::Writing);
             vec![Command::ExportReport {
@@ -869,6 +875,12 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
             {
                 app.set_status(Level::Warn, format!("note: {w}"));
             }
+            // Every inspection gets its report right away, as in the demo
+            // (issue 5); F6 then shows where it went.
+            let export = Command::ExportReport {
+                compare_dir: outcome.compare_dir.clone(),
+                history_id: outcome.history_id,
+            };
             app.phase = Phase::Result(Box::new(ResultState {
                 outcome: *outcome,
                 selected: 0,
@@ -876,11 +888,13 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
                 views: None,
                 view_seq: 0,
                 view_error: None,
-                report: None,
+                report: Some(ReportState::Writing),
                 added_to_golden: false,
                 whole_part: false,
             }));
-            app.render_request().into_iter().collect()
+            let mut cmds: Vec<Command> = app.render_request().into_iter().collect();
+            cmds.push(export);
+            cmds
         }
         JobMsg::InspectionFailed(msg) => {
             app.phase = Phase::Idle;
@@ -1229,23 +1243,21 @@ pub(crate) mod tests {
     #[test]
     fn export_and_next_part() {
         let mut app = ready_app();
-        update(
+        let cmds = update(
             &mut app,
             Event::Job(JobMsg::InspectionDone(Box::new(outcome(true)))),
         );
-        assert_eq!(app.passed_scans.len(), 1);
-        let cmds = update(&mut app, key(KeyCode::F(6)));
-        assert_eq!(
-            cmds,
-            vec![Command::ExportReport {
+        assert!(
+            cmds.contains(&Command::ExportReport {
                 compare_dir: PathBuf::from("reports/station/compare/P-1"),
                 history_id: Some(1)
-            }]
+            }),
+            "the report is written right away: {cmds:?}"
         );
-        assert!(
-            update(&mut app, key(KeyCode::F(6))).is_empty(),
-            "one export at a time"
-        );
+        assert_eq!(app.passed_scans.len(), 1);
+        // The report is written as soon as the result is in.
+        let cmds = update(&mut app, key(KeyCode::F(6)));
+        assert!(cmds.is_empty(), "one export at a time: {cmds:?}");
         update(
             &mut app,
             Event::Job(JobMsg::ReportDone {
