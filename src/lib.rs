@@ -10,6 +10,7 @@
 pub mod abtf;
 pub mod build;
 pub mod eval;
+mod fsutil;
 pub mod golden;
 pub mod history;
 pub mod image_buf;

@@ -18,9 +18,7 @@ use crate::abtf::AbtfHeader;
 use crate::golden::GoldenModel;
 use crate::profile::{Profile, Resample};
 use serde_json::{Value, json};
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 /// The header of `defects.csv` (contract).
@@ -62,8 +60,6 @@ pub const RESPONSE_HEADER: [&str; 7] = [
 pub const SUMMARY_FORMAT: &str = "abtf-inspect-results";
 pub const SUMMARY_VERSION: u32 = 1;
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
 /// What the summary says about the inputs.
 pub struct SummaryContext<'a> {
     pub golden_dir: &'a Path,
@@ -83,28 +79,12 @@ fn io_err(path: &Path, source: std::io::Error) -> CompareError {
 }
 
 fn temp_name(target: &Path) -> PathBuf {
-    let name = target
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    target.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()))
+    crate::fsutil::temp_sibling(target)
 }
 
 /// Write `bytes` to `path` through a temporary file and a rename.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CompareError> {
-    let tmp = temp_name(path);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io_err(path, e));
-    }
-    Ok(())
+    crate::fsutil::write_atomic(path, bytes).map_err(|e| io_err(path, e))
 }
 
 fn csv_bytes(

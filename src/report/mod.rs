@@ -33,7 +33,6 @@ pub use inputs::{CompareFolder, DefectRow, ResponseRow, SituationRow};
 pub use viewer::{ViewerData, ViewerOptions};
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 /// Command-line arguments of `abtf-inspect report`.
@@ -186,33 +185,11 @@ pub fn default_report_dir(
     ))
 }
 
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// A hidden temporary sibling of `target`, unique per process and call.
-pub(crate) fn temp_sibling(target: &Path) -> PathBuf {
-    let name = target
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    target.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()))
-}
+pub(crate) use crate::fsutil::temp_sibling;
 
 /// Write `bytes` to `path` through a temporary file and a rename.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
-    use std::io::Write;
-    let tmp = temp_sibling(path);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io_err(path, e));
-    }
-    Ok(())
+    crate::fsutil::write_atomic(path, bytes).map_err(|e| io_err(path, e))
 }
 
 /// Total bytes of the regular files under `dir`.
