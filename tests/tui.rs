@@ -472,6 +472,77 @@ fn end_to_end_in_tmux() {
     }
 }
 
+/// A panic on the UI thread gives the terminal back: main screen, the
+/// terminal modes as before (raw mode off), and the panic message readable.
+#[test]
+fn panic_restores_the_terminal_in_tmux() {
+    if !have_tmux() {
+        assert!(
+            std::env::var_os("ABTF_REQUIRE_TMUX").is_none(),
+            "ABTF_REQUIRE_TMUX is set but tmux is not installed"
+        );
+        eprintln!("tmux not found: skipping the panic test");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let bin = env!("CARGO_BIN_EXE_abtf-inspect");
+    let tmux = Tmux {
+        socket: format!("abtf-tui-panic-{}", std::process::id()),
+        session: "station",
+    };
+    // `stty -g` before and after: raw mode left on would differ. The shell
+    // stays so the pane can be read after the station is gone.
+    let cmd = format!(
+        "cd '{}' && stty -g > before && RUST_BACKTRACE=0 {}=1500 '{bin}'; echo \"EXIT=$?\"; stty -g > after; \
+         cmp -s before after && echo TTY-RESTORED; sleep 60",
+        dir.path().display(),
+        abtf_inspect::tui::PANIC_TEST_ENV
+    );
+    let out = tmux.cmd(&[
+        "new-session",
+        "-d",
+        "-s",
+        tmux.session,
+        "-x",
+        "80",
+        "-y",
+        "24",
+        &cmd,
+    ]);
+    assert!(out.status.success(), "tmux new-session: {out:?}");
+    let long = Duration::from_secs(60);
+    let screen = tmux.wait_for("TTY-RESTORED", long);
+    assert!(screen.contains("EXIT=101"), "a panic exits 101:\n{screen}");
+    assert!(
+        screen.contains("asked the station to panic"),
+        "the panic message is readable on the main screen:\n{screen}"
+    );
+    let alt = tmux.cmd(&[
+        "display-message",
+        "-p",
+        "-t",
+        tmux.session,
+        "#{alternate_on}",
+    ]);
+    assert_eq!(
+        String::from_utf8_lossy(&alt.stdout).trim(),
+        "0",
+        "the alternate screen is left"
+    );
+    let cursor = tmux.cmd(&[
+        "display-message",
+        "-p",
+        "-t",
+        tmux.session,
+        "#{cursor_flag}",
+    ]);
+    assert_eq!(
+        String::from_utf8_lossy(&cursor.stdout).trim(),
+        "1",
+        "the cursor is shown again"
+    );
+}
+
 // ---- the job runner, driven through the app's update rule -----------------
 
 use abtf_inspect::tui::app::Command as AppCommand;

@@ -18,6 +18,7 @@
 //!   file is cut off mid-write.
 
 pub mod app;
+pub mod graphics;
 pub mod jobs;
 pub mod ui;
 
@@ -32,6 +33,11 @@ use std::time::Duration;
 
 /// Redraw period: the UI redraws this often whether or not anything happened.
 pub const TICK: Duration = Duration::from_millis(50);
+
+/// Diagnostics: the UI thread panics this many milliseconds after start, so
+/// a test (or a doubting engineer) can see the terminal given back after a
+/// panic (`tests/tui.rs`). Unset in normal use.
+pub const PANIC_TEST_ENV: &str = "ABTF_TUI_PANIC_AFTER_MS";
 
 /// Where the station works.
 #[derive(Debug, Clone, PartialEq)]
@@ -165,6 +171,7 @@ pub fn run_loop<B: Backend, E: EventSource>(
     app: &mut App,
     events: &mut E,
     jobs: &mut jobs::Jobs,
+    gfx: &mut graphics::Graphics,
 ) -> Result<(), TuiError>
 where
     std::io::Error: From<B::Error>,
@@ -175,13 +182,22 @@ where
     for c in app.start() {
         jobs.execute(c);
     }
+    let panic_at = std::env::var(PANIC_TEST_ENV)
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .map(|ms| std::time::Instant::now() + Duration::from_millis(ms));
     while !app.quit {
         if SIGNALLED.load(Ordering::SeqCst) {
             app.quit = true;
             break;
         }
+        if let Some(at) = panic_at
+            && std::time::Instant::now() >= at
+        {
+            panic!("{PANIC_TEST_ENV} asked the station to panic (terminal-restore test)");
+        }
         terminal
-            .draw(|f| ui::draw(f, app))
+            .draw(|f| ui::draw_with(f, app, gfx))
             .map_err(std::io::Error::from)?;
         let mut cmds: Vec<Command> = Vec::new();
         for m in jobs.drain() {
@@ -283,6 +299,14 @@ fn restore_stderr() {
 /// Puts the terminal back (raw mode off, main screen, cursor shown,
 /// standard error back on the terminal).
 fn restore_terminal() {
+    // Once only: leaving the alternate screen a second time (the guard's
+    // drop after the panic hook already restored) jumps the cursor back to
+    // where the station started, and the shell then overwrites the panic
+    // message.
+    static RESTORED: AtomicBool = AtomicBool::new(false);
+    if RESTORED.swap(true, Ordering::SeqCst) {
+        return;
+    }
     restore_stderr();
     let _ = crossterm::terminal::disable_raw_mode();
     let _ = crossterm::execute!(
@@ -334,7 +358,24 @@ pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
     let backend = ratatui::backend::CrosstermBackend::new(std::io::stdout());
     let mut terminal: Terminal<ratatui::backend::CrosstermBackend<Stdout>> =
         Terminal::new(backend)?;
+    // Ask the terminal for a graphics protocol now: its answer arrives on
+    // standard input, before the loop starts reading keys.
+    let mode = match graphics::GraphicsMode::from_env() {
+        Ok(m) => m,
+        Err(msg) => {
+            app.status = Some((app::Level::Warn, format!("{msg}; using auto")));
+            graphics::GraphicsMode::Auto
+        }
+    };
+    let mut gfx = graphics::Graphics::detect(mode);
+    eprintln!("station: images drawn with {}", gfx.name());
     terminal.clear()?;
     let mut jobs = jobs::Jobs::new(paths);
-    run_loop(&mut terminal, &mut app, &mut CrosstermEvents, &mut jobs)
+    run_loop(
+        &mut terminal,
+        &mut app,
+        &mut CrosstermEvents,
+        &mut jobs,
+        &mut gfx,
+    )
 }

@@ -4,11 +4,13 @@
 //! with the run summary (always visible), three setting lines (profile,
 //! golden model, part id), the screen's body, a status line and the help
 //! bar. Images are drawn with half blocks (`▀`, foreground = upper pixel,
-//! background = lower pixel), which every terminal with colour shows.
+//! background = lower pixel), which every terminal with colour shows, or
+//! through the terminal's graphics protocol ([`super::graphics`]).
 
 use super::app::{
     App, Level, Outcome, Phase, ReportState, ResultState, ScanState, Screen, Stage, Thumb,
 };
+use super::graphics::{Graphics, Slot};
 use ratatui::Frame;
 use ratatui::buffer::Buffer;
 use ratatui::layout::{Constraint, Layout, Rect};
@@ -26,8 +28,15 @@ pub const BANNER_ROWS: u16 = 3;
 const PASS_BG: Color = Color::Rgb(0, 135, 0);
 const FAIL_BG: Color = Color::Rgb(190, 0, 0);
 
-/// Draw the whole station.
+/// Draw the whole station with half-block images (what the snapshot tests
+/// pin).
 pub fn draw(f: &mut Frame, app: &App) {
+    draw_with(f, app, &mut Graphics::halfblocks());
+}
+
+/// Draw the whole station, images through `gfx` (half blocks, or the
+/// terminal's graphics protocol).
+pub fn draw_with(f: &mut Frame, app: &App, gfx: &mut Graphics) {
     let area = f.area();
     // A long message (a history error names its file) gets a second row.
     let status_rows = match &app.status {
@@ -52,8 +61,8 @@ pub fn draw(f: &mut Frame, app: &App) {
     match app.screen {
         Screen::Station => match &app.phase {
             Phase::Idle => draw_idle(f, app, body),
-            Phase::Scanning(s) => draw_scanning(f, s, body),
-            Phase::Result(r) => draw_result(f, r, body),
+            Phase::Scanning(s) => draw_scanning(f, s, body, gfx),
+            Phase::Result(r) => draw_result(f, r, body, gfx),
         },
         Screen::Golden => draw_golden(f, app, body),
         Screen::History => draw_history(f, app, body),
@@ -179,7 +188,7 @@ fn draw_idle(f: &mut Frame, app: &App, area: Rect) {
     f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
 }
 
-fn draw_scanning(f: &mut Frame, s: &ScanState, area: Rect) {
+fn draw_scanning(f: &mut Frame, s: &ScanState, area: Rect, gfx: &mut Graphics) {
     let thumb_cols = (area.width / 3).min(2 * area.height.saturating_sub(1));
     let [left, right] =
         Layout::horizontal([Constraint::Min(20), Constraint::Length(thumb_cols)]).areas(area);
@@ -239,7 +248,7 @@ fn draw_scanning(f: &mut Frame, s: &ScanState, area: Rect) {
             Layout::vertical([Constraint::Length(1), Constraint::Min(1)]).areas(right);
         f.render_widget(Paragraph::new("latest capture"), label);
         if let Some(t) = &s.thumb {
-            f.render_widget(HalfBlocks(t), img);
+            gfx.draw(f, Slot::Capture, t, img);
         }
     }
 }
@@ -276,7 +285,7 @@ fn verdict_banner(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'stati
     .style(Style::new().bg(bg).fg(Color::White))
 }
 
-fn draw_result(f: &mut Frame, r: &ResultState, area: Rect) {
+fn draw_result(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
     let [banner, rest] =
         Layout::vertical([Constraint::Length(BANNER_ROWS), Constraint::Min(0)]).areas(area);
     f.render_widget(verdict_banner(&r.outcome, r.report.as_ref()), banner);
@@ -287,7 +296,7 @@ fn draw_result(f: &mut Frame, r: &ResultState, area: Rect) {
     ])
     .areas(rest);
     draw_defects(f, r, left);
-    draw_views(f, r, right);
+    draw_views(f, r, right, gfx);
 }
 
 fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
@@ -339,7 +348,7 @@ fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
     f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
 }
 
-fn draw_views(f: &mut Frame, r: &ResultState, area: Rect) {
+fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
     if area.width < 6 || area.height < 3 {
         return;
     }
@@ -386,9 +395,9 @@ fn draw_views(f: &mut Frame, r: &ResultState, area: Rect) {
             images,
         ),
         (Some(v), None) => {
-            f.render_widget(HalfBlocks(&v.golden), cols[0]);
-            f.render_widget(HalfBlocks(&v.sample), cols[2]);
-            f.render_widget(HalfBlocks(&v.difference), cols[4]);
+            gfx.draw(f, Slot::Golden, &v.golden, cols[0]);
+            gfx.draw(f, Slot::Sample, &v.sample, cols[2]);
+            gfx.draw(f, Slot::Difference, &v.difference, cols[4]);
         }
         (None, None) => f.render_widget(Paragraph::new("rendering…"), images),
     }
