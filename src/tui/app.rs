@@ -294,6 +294,10 @@ pub struct App {
     pub passed_scans: Vec<PathBuf>,
     /// Terminal size, cols × rows.
     pub size: (u16, u16),
+    /// Image pixels per view pixel of [`view_px`]: 1 for half blocks; a
+    /// terminal with a graphics protocol shows a cell's width in font
+    /// pixels, so the views are rendered that much finer.
+    pub view_scale: u32,
     pub quit: bool,
 }
 
@@ -418,6 +422,7 @@ impl App {
             status: None,
             passed_scans: Vec::new(),
             size: (80, 24),
+            view_scale: 1,
             quit: false,
         }
     }
@@ -446,6 +451,8 @@ impl App {
 
     fn render_request(&mut self) -> Option<Command> {
         let (w, h) = view_px(self.size);
+        let k = self.view_scale.clamp(1, 16);
+        let (w, h) = (w * k, h * k);
         let Phase::Result(r) = &mut self.phase else {
             return None;
         };
@@ -1162,6 +1169,23 @@ pub(crate) mod tests {
             RunSummary::default(),
             "a cancelled scan is not counted"
         );
+    }
+
+    #[test]
+    fn graphics_terminals_get_finer_views() {
+        let mut app = ready_app();
+        app.view_scale = 10;
+        typed(&mut app, "P-1");
+        update(&mut app, key(KeyCode::Enter));
+        let cmds = update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(false)))),
+        );
+        let Some(Command::Render(r)) = cmds.first() else {
+            panic!("expected a render request, got {cmds:?}")
+        };
+        let (w, h) = view_px(app.size);
+        assert_eq!((r.width_px, r.height_px), (10 * w, 10 * h));
     }
 
     #[test]

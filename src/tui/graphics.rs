@@ -151,6 +151,15 @@ impl Graphics {
         }
     }
 
+    /// Font pixels per cell column when images are real pixels (the views
+    /// are then rendered this much finer); 1 for half blocks.
+    pub fn view_scale(&self) -> u32 {
+        match &self.picker {
+            Some(p) => u32::from(p.font_size().width).clamp(1, 16),
+            None => 1,
+        }
+    }
+
     /// Draw `thumb` into `area` (aspect kept, top-left aligned, nearest
     /// pixel so a difference heatmap keeps its hard edges).
     pub fn draw(&mut self, f: &mut Frame, slot: Slot, thumb: &Thumb, area: Rect) {
@@ -252,6 +261,7 @@ mod tests {
     fn halfblocks_draws_the_stations_own_blocks() {
         let mut g = Graphics::halfblocks();
         assert_eq!(g.name(), "half blocks");
+        assert_eq!(g.view_scale(), 1);
         let mut t = Terminal::new(TestBackend::new(8, 4)).unwrap();
         let th = thumb(8, 8);
         t.draw(|f| g.draw(f, Slot::Capture, &th, f.area())).unwrap();
@@ -271,6 +281,7 @@ mod tests {
         p.set_protocol_type(ProtocolType::Sixel);
         let mut g = Graphics::with_picker(p);
         assert_eq!(g.name(), "sixel");
+        assert_eq!(g.view_scale(), 10, "10×20 cells: 10 pixels per column");
         let mut t = Terminal::new(TestBackend::new(20, 6)).unwrap();
         let th = thumb(16, 16);
         t.draw(|f| g.draw(f, Slot::Golden, &th, f.area())).unwrap();

@@ -368,6 +368,7 @@ pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
         }
     };
     let mut gfx = graphics::Graphics::detect(mode);
+    app.view_scale = gfx.view_scale();
     eprintln!("station: images drawn with {}", gfx.name());
     terminal.clear()?;
     let mut jobs = jobs::Jobs::new(paths);
