@@ -711,6 +711,61 @@ fn jobs_build_golden_then_inspect_virtual_and_folder_parts() {
 }
 
 #[test]
+fn jobs_build_golden_from_capture_folders() {
+    use crossterm::event::KeyCode;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = StationPaths::new(dir.path().join("reports"));
+    let mut jobs = Jobs::new(paths.clone());
+    let mut app = App::new(paths.clone());
+    app.profile = 1; // quick
+    update(&mut app, key(KeyCode::F(8)));
+    update(&mut app, key(KeyCode::F(4)));
+    // An empty inbox: a message naming it, nothing built.
+    let cmds = update(&mut app, key(KeyCode::Char('b')));
+    pump(
+        &mut app,
+        &mut jobs,
+        cmds,
+        |a| a.golden.job.is_none() && a.status.is_some(),
+        "the empty-inbox error",
+    );
+    let (_, msg) = app.status.clone().unwrap();
+    assert!(msg.contains("golden-inbox"), "{msg}");
+    assert!(!paths.golden_dir("quick").exists());
+    // Three good parts written by the CLI's virtual rig as capture folders.
+    for (k, part) in ["G-A", "G-B", "G-C"].iter().enumerate() {
+        let out = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
+            .args(["scan", "--profile", "quick", "--part", part])
+            .args(["--seed", &(11 + k).to_string()])
+            .arg("--keep-captures")
+            .arg(paths.golden_inbox.join(part))
+            .arg("--out")
+            .arg(dir.path().join(format!("{part}.abtf")))
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "scan --keep-captures: {out:?}");
+    }
+    let cmds = update(&mut app, key(KeyCode::Char('b')));
+    pump(
+        &mut app,
+        &mut jobs,
+        cmds,
+        |a| a.golden.job.is_none() && a.golden.summary.is_some(),
+        "the golden build from folders",
+    );
+    let g = app.golden.summary.clone().unwrap();
+    assert_eq!(g.parts, 3, "{g:?}");
+    for part in ["G-A", "G-B", "G-C"] {
+        assert!(
+            g.part_ids.iter().any(|p| p == part),
+            "{part} in {:?}",
+            g.part_ids
+        );
+    }
+    jobs.shutdown();
+}
+
+#[test]
 fn cancelled_scan_leaves_no_file() {
     use abtf_inspect::build::{BuildOptions, build_abtf};
     use std::sync::atomic::{AtomicBool, Ordering};

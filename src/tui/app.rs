@@ -34,6 +34,9 @@ pub struct StationPaths {
     /// Capture folders from an outside rig, one per part id:
     /// `<root>/station/inbox/<part id>/` (DESIGN.md "Capture folder").
     pub inbox: PathBuf,
+    /// Capture folders of good parts for a new golden model (golden screen
+    /// **B** with capture folders): `<root>/station/golden-inbox/<part>/`.
+    pub golden_inbox: PathBuf,
 }
 
 impl StationPaths {
@@ -42,6 +45,7 @@ impl StationPaths {
             work_dir: reports_root.join("station"),
             db: reports_root.join(crate::history::DB_FILE),
             inbox: reports_root.join("station").join("inbox"),
+            golden_inbox: reports_root.join("station").join("golden-inbox"),
             reports_root,
         }
     }
@@ -379,7 +383,11 @@ pub enum Command {
     BuildGolden {
         profile: String,
         golden_dir: PathBuf,
+        /// Good parts to scan on the virtual rig.
         parts: usize,
+        /// Where the good parts come from: scanned on the virtual rig, or
+        /// the capture folders in [`StationPaths::golden_inbox`].
+        rig: Rig,
     },
     ExtendGolden {
         profile: String,
@@ -759,8 +767,12 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
                 return vec![];
             }
+            let label = match app.rig {
+                Rig::Virtual => format!("scanning {GOLDEN_BUILD_PARTS} good parts"),
+                Rig::Folder => "reading the good parts' capture folders".to_string(),
+            };
             app.golden.job = Some(GoldenJob {
-                label: format!("scanning {GOLDEN_BUILD_PARTS} good parts"),
+                label,
                 done: 0,
                 total: 0,
             });
@@ -768,6 +780,7 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 profile: app.profile_name().to_string(),
                 golden_dir: app.golden_dir(),
                 parts: GOLDEN_BUILD_PARTS,
+                rig: app.rig,
             }]
         }
         KeyCode::Char('e') | KeyCode::Char('E') => {
@@ -1362,7 +1375,8 @@ pub(crate) mod tests {
             vec![Command::BuildGolden {
                 profile: "default".into(),
                 golden_dir: PathBuf::from("r/station/golden-default"),
-                parts: GOLDEN_BUILD_PARTS
+                parts: GOLDEN_BUILD_PARTS,
+                rig: Rig::Virtual,
             }]
         );
         assert!(update(&mut app, key(KeyCode::Char('b'))).is_empty(), "busy");

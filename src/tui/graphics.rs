@@ -65,6 +65,9 @@ impl GraphicsMode {
     }
 }
 
+/// How long the start-up query waits for the terminal's answer.
+pub const QUERY_TIMEOUT_MS: i32 = 500;
+
 /// Which image on screen; each keeps its own encoded protocol.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Slot {
@@ -122,7 +125,14 @@ impl Graphics {
         if mode == GraphicsMode::Halfblocks {
             return Self::halfblocks();
         }
-        let queried = Picker::from_query_stdio().ok();
+        // A terminal that does not answer every query (tmux) costs the
+        // whole timeout once at start; 0.5 s is ample for a local or an
+        // ssh terminal's reply.
+        let options = ratatui_image::picker::cap_parser::QueryStdioOptions {
+            timeout_ms: QUERY_TIMEOUT_MS,
+            ..Default::default()
+        };
+        let queried = Picker::from_query_stdio_with_options(options).ok();
         let forced = match mode {
             GraphicsMode::Auto | GraphicsMode::Halfblocks => None,
             GraphicsMode::Sixel => Some(ProtocolType::Sixel),

@@ -111,6 +111,7 @@ impl Jobs {
                 profile,
                 golden_dir,
                 parts,
+                rig,
             } => {
                 let cancel = self.fresh_cancel();
                 self.spawn("tui-golden", JobMsg::GoldenFailed, move || {
@@ -118,7 +119,7 @@ impl Jobs {
                         &paths,
                         &profile,
                         &golden_dir,
-                        parts,
+                        GoldenSource::new(rig, parts),
                         &cancel,
                         &tx,
                     ) {
@@ -644,13 +645,64 @@ fn golden_progress<'a>(
     }
 }
 
-/// Scan `count` good parts on the virtual rig and build a new golden
-/// model from them (replacing the station's model for the profile).
+/// Where a new golden model's good parts come from.
+enum GoldenSource {
+    /// This many parts scanned on the virtual rig.
+    Virtual(usize),
+    /// Every capture folder in [`StationPaths::golden_inbox`].
+    Folders,
+}
+
+impl GoldenSource {
+    fn new(rig: Rig, parts: usize) -> Self {
+        match rig {
+            Rig::Virtual => Self::Virtual(parts),
+            Rig::Folder => Self::Folders,
+        }
+    }
+}
+
+/// The capture folders (a `capture.csv` or an `.lp` inside) directly in
+/// `inbox`, by name; an empty or missing inbox is an error that says where
+/// to put them.
+pub fn golden_capture_folders(inbox: &Path) -> Result<Vec<(String, PathBuf)>, String> {
+    let rd = std::fs::read_dir(inbox).map_err(|e| {
+        format!(
+            "no capture folders of good parts in {} ({e}): put one folder per good part there",
+            inbox.display()
+        )
+    })?;
+    let mut found: Vec<(String, PathBuf)> = rd
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .filter(|p| {
+            p.join("capture.csv").is_file()
+                || std::fs::read_dir(p).is_ok_and(|rd| {
+                    rd.filter_map(|e| e.ok())
+                        .any(|e| e.path().extension().is_some_and(|x| x == "lp"))
+                })
+        })
+        .filter_map(|p| Some((p.file_name()?.to_string_lossy().into_owned(), p)))
+        .collect();
+    found.sort();
+    if found.is_empty() {
+        return Err(format!(
+            "no capture folders of good parts in {}: put one folder per good part there",
+            inbox.display()
+        ));
+    }
+    Ok(found)
+}
+
+/// Scan good parts (on the virtual rig, or from the golden inbox's capture
+/// folders) and build a new golden model from them (replacing the
+/// station's model for the profile only once the new one is complete).
 fn build_new_golden(
     paths: &StationPaths,
     profile: &str,
     golden_dir: &Path,
-    count: usize,
+    source: GoldenSource,
     cancel: &Arc<AtomicBool>,
     tx: &Sender<JobMsg>,
 ) -> Result<String, String> {
@@ -663,15 +715,36 @@ fn build_new_golden(
         }
         let _ = std::fs::remove_dir(&dir);
     };
+    let folders = match source {
+        GoldenSource::Virtual(_) => Vec::new(),
+        GoldenSource::Folders => golden_capture_folders(&paths.golden_inbox)?,
+    };
+    let count = match source {
+        GoldenSource::Virtual(n) => n,
+        GoldenSource::Folders => folders.len(),
+    };
     for k in 1..=count {
-        let part = format!("GOOD-REF-{k}");
+        let part = match folders.get(k - 1) {
+            Some((name, _)) => crate::report::sanitize_component(name),
+            None => format!("GOOD-REF-{k}"),
+        };
         let _ = tx.send(JobMsg::GoldenProgress(GoldenJob {
             label: format!("scanning good part {k} of {count}"),
             done: 0,
             total: profile.situation_count(),
         }));
         let path = dir.join(format!("{part}.abtf"));
-        match scan_virtual(&profile, &part, k as u64, vec![], &path, cancel, tx) {
+        let scanned = match folders.get(k - 1) {
+            None => scan_virtual(&profile, &part, k as u64, vec![], &path, cancel, tx),
+            Some((name, folder)) => match FolderRig::open(folder, Some(&profile)) {
+                Ok(rig) => scan_from(&rig, &profile, name, &path, cancel, tx),
+                Err(e) => Err(ScanEnd::Failed(format!(
+                    "good part {name} in {}: {e}",
+                    folder.display()
+                ))),
+            },
+        };
+        match scanned {
             Ok(()) => parts.push(path),
             Err(ScanEnd::Cancelled) => {
                 cleanup(&parts);

@@ -358,8 +358,13 @@ pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
     let backend = ratatui::backend::CrosstermBackend::new(std::io::stdout());
     let mut terminal: Terminal<ratatui::backend::CrosstermBackend<Stdout>> =
         Terminal::new(backend)?;
-    // Ask the terminal for a graphics protocol now: its answer arrives on
-    // standard input, before the loop starts reading keys.
+    // Show the station at once, then ask the terminal for a graphics
+    // protocol: its answer arrives on standard input, so this must come
+    // before the loop starts reading keys.
+    terminal.clear()?;
+    terminal
+        .draw(|f| ui::draw(f, &app))
+        .map_err(std::io::Error::from)?;
     let mode = match graphics::GraphicsMode::from_env() {
         Ok(m) => m,
         Err(msg) => {

@@ -461,10 +461,16 @@ fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
     lines.push(Line::raw(""));
     lines.push(Line::from(vec![
         Span::styled(" B ", key_style()),
-        Span::raw(format!(
-            " build a new model from {} good parts scanned now",
-            super::app::GOLDEN_BUILD_PARTS
-        )),
+        Span::raw(match app.rig {
+            super::app::Rig::Virtual => format!(
+                " build a new model from {} good parts scanned now",
+                super::app::GOLDEN_BUILD_PARTS
+            ),
+            super::app::Rig::Folder => format!(
+                " build a new model from the good parts' capture folders in {}",
+                app.paths.golden_inbox.display()
+            ),
+        }),
     ]));
     lines.push(Line::from(vec![
         Span::styled(" E ", key_style()),
