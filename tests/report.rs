@@ -4,13 +4,13 @@
 //! whose ids try to inject markup or climb out of the reports folder.
 //! The browser half (headless Chromium) is `tests/report_browser.rs`.
 
+mod common;
+
 use abtf_inspect::abtf::AbtfReader;
-use abtf_inspect::build::{BuildOptions, build_abtf};
-use abtf_inspect::golden::{GoldenModel, GoldenOptions, build_golden};
+use abtf_inspect::golden::GoldenModel;
 use abtf_inspect::inspect::{CompareOptions, compare};
 use abtf_inspect::profile::{Profile, Resample};
 use abtf_inspect::report::{CompareFolder, ReportOptions, ViewerData, ViewerOptions, write_report};
-use abtf_inspect::rig::sim::{DefectSpec, SimRig};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -23,50 +23,11 @@ struct Fixture {
 
 static FIXTURE: OnceLock<Fixture> = OnceLock::new();
 
-fn scan(
-    dir: &Path,
-    profile: &Profile,
-    id: &str,
-    file: &str,
-    seed: u64,
-    defects: &[&str],
-) -> PathBuf {
-    let specs: Vec<DefectSpec> = defects
-        .iter()
-        .map(|d| d.parse().unwrap_or_else(|e| panic!("{d}: {e}")))
-        .collect();
-    let rig = SimRig::new(profile, id, seed, specs).expect("sim rig");
-    let out = dir.join(format!("{file}.abtf"));
-    let bo = BuildOptions {
-        sample_type: profile.acquisition.sample_type,
-        resample: profile.acquisition.resample,
-        profile_name: profile.name.clone(),
-        ..BuildOptions::default()
-    };
-    build_abtf(&rig, &bo, &out).expect("build");
-    out
-}
-
 fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
         let profile = Profile::builtin("quick").expect("quick profile");
-        let parts: Vec<PathBuf> = (0..3)
-            .map(|k| {
-                scan(
-                    dir.path(),
-                    &profile,
-                    &format!("good-{k}"),
-                    &format!("good-{k}"),
-                    1000 + k,
-                    &[],
-                )
-            })
-            .collect();
-        let golden = dir.path().join("golden");
-        let mut go = GoldenOptions::from_profile(&profile);
-        go.register = CompareOptions::from_profile(&profile).register;
-        build_golden(&parts, &golden, &go).expect("golden");
+        let golden = common::golden_of_good_parts(dir.path(), &profile, 3, 1000);
         Fixture {
             dir,
             profile,
@@ -85,7 +46,7 @@ const DAMAGE: [&str; 2] = [
 fn compared(tag: &str, id: &str, seed: u64, damaged: bool) -> PathBuf {
     let f = fixture();
     let defects: &[&str] = if damaged { &DAMAGE } else { &[] };
-    let sample = scan(f.dir.path(), &f.profile, id, tag, seed, defects);
+    let sample = common::scan_virtual(f.dir.path(), &f.profile, id, tag, seed, defects);
     let out = f.dir.path().join(format!("compare-{tag}"));
     compare(
         &f.golden,
@@ -481,23 +442,8 @@ fn viewer_planes_are_area_means_of_the_golden_and_warped_sample() {
 fn measure_default() {
     let dir = tempfile::tempdir().expect("temp dir");
     let profile = Profile::builtin("default").expect("default");
-    let parts: Vec<PathBuf> = (0..3)
-        .map(|k| {
-            scan(
-                dir.path(),
-                &profile,
-                &format!("good-{k}"),
-                &format!("good-{k}"),
-                10 + k,
-                &[],
-            )
-        })
-        .collect();
-    let golden = dir.path().join("golden");
-    let mut go = GoldenOptions::from_profile(&profile);
-    go.register = CompareOptions::from_profile(&profile).register;
-    build_golden(&parts, &golden, &go).expect("golden");
-    let sample = scan(
+    let golden = common::golden_of_good_parts(dir.path(), &profile, 3, 10);
+    let sample = common::scan_virtual(
         dir.path(),
         &profile,
         "DAMAGED-1",

@@ -12,13 +12,12 @@
 //! Artifacts (kept for a person to look at): `target/tmp/report_browser/`
 //! holds the report, `screenshot.png`, the dumped DOM and Chromium's log.
 
-use abtf_inspect::build::{BuildOptions, build_abtf};
-use abtf_inspect::golden::{GoldenOptions, build_golden};
+mod common;
+
 use abtf_inspect::inspect::{CompareOptions, compare};
 use abtf_inspect::lighting::Grid;
 use abtf_inspect::profile::Profile;
 use abtf_inspect::report::{ReportOptions, write_report};
-use abtf_inspect::rig::sim::{DefectSpec, SimRig};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
@@ -54,23 +53,6 @@ fn artifacts() -> PathBuf {
     Path::new(env!("CARGO_TARGET_TMPDIR")).join("report_browser")
 }
 
-fn scan(dir: &Path, profile: &Profile, id: &str, seed: u64, defects: &[&str]) -> PathBuf {
-    let specs: Vec<DefectSpec> = defects
-        .iter()
-        .map(|d| d.parse().unwrap_or_else(|e| panic!("{d}: {e}")))
-        .collect();
-    let rig = SimRig::new(profile, id, seed, specs).expect("sim rig");
-    let out = dir.join(format!("{id}.abtf"));
-    let bo = BuildOptions {
-        sample_type: profile.acquisition.sample_type,
-        resample: profile.acquisition.resample,
-        profile_name: profile.name.clone(),
-        ..BuildOptions::default()
-    };
-    build_abtf(&rig, &bo, &out).expect("build");
-    out
-}
-
 struct Fixture {
     _dir: tempfile::TempDir,
     /// The report folder (under `artifacts()/reports/`).
@@ -86,16 +68,11 @@ fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
         let profile = Profile::builtin("quick").expect("quick");
-        let parts: Vec<PathBuf> = (0..3)
-            .map(|k| scan(dir.path(), &profile, &format!("good-{k}"), 1000 + k, &[]))
-            .collect();
-        let golden = dir.path().join("golden");
-        let mut go = GoldenOptions::from_profile(&profile);
-        go.register = CompareOptions::from_profile(&profile).register;
-        build_golden(&parts, &golden, &go).expect("golden");
-        let sample = scan(
+        let golden = common::golden_of_good_parts(dir.path(), &profile, 3, 1000);
+        let sample = common::scan_virtual(
             dir.path(),
             &profile,
+            "DAMAGED-1",
             "DAMAGED-1",
             101,
             &[
