@@ -362,9 +362,7 @@ pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
     // protocol: its answer arrives on standard input, so this must come
     // before the loop starts reading keys.
     terminal.clear()?;
-    terminal
-        .draw(|f| ui::draw(f, &app))
-        .map_err(std::io::Error::from)?;
+    terminal.draw(|f| ui::draw(f, &app))?;
     let mode = match graphics::GraphicsMode::from_env() {
         Ok(m) => m,
         Err(msg) => {
