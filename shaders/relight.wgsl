@@ -1,9 +1,17 @@
 // Relighting pass: an ABTF on a mesh, lit by directional and point lights.
 //
-// A line-by-line transcription of src/render/shade.rs and of
+// A line-by-line transcription of src/render/shade.rs, of
 // lighting::Grid::weights (the one definition of grid interpolation: φ wrap,
-// pole plane, clamps, horizon fade); the CPU reference renderer runs the same
-// math and the tests hold the two to 1/255 mean, 4/255 max.
+// pole plane, clamps, horizon fade) and of lighting::Triangulation::weights_at
+// (scattered tables: barycentric weights in the triangle holding the
+// projected light, found through a bucket grid; outside the hull the nearest
+// hull point); the CPU reference renderer runs the same math and the tests
+// hold the two to 1/255 mean, 4/255 max.
+//
+// The lighting table is one u32 buffer (render::gpu::table_words): word 0 is
+// the mode (0 grid, 1 scattered), words 1 and 2 the offsets of the θ and φ
+// axes (f32 bits), word 3 the offset of the triangulation
+// (lighting::Triangulation::gpu_words: offsets inside it are absolute).
 //
 // Planes live in a texture array (rgba16float, filterable everywhere) holding
 // only the situations the frame can reach; remap[situation] is the layer, or
@@ -12,6 +20,11 @@
 const MISSING: u32 = 0xffffffffu;
 // sin(HORIZON_FADE_DEG = 2°): the horizon fade of lighting::horizon_visibility.
 const SIN_HORIZON_FADE: f32 = 0.034899496702500969;
+const HALF_PI: f32 = 1.5707963267948966;
+// Smallest barycentric coordinate still inside a triangle: looser than the
+// CPU's 1e-12 for f32 rounding; the bucket grid pads triangle boxes by 1e-5
+// so such points are still found.
+const INSIDE_TOL: f32 = 1e-5;
 
 struct Frame {
     clip_from_world: mat4x4<f32>,
@@ -35,8 +48,7 @@ struct Light {
 
 @group(0) @binding(0) var<uniform> frame: Frame;
 @group(0) @binding(1) var<storage, read> lights: array<Light>;
-@group(0) @binding(2) var<storage, read> thetas: array<f32>;
-@group(0) @binding(3) var<storage, read> phis: array<f32>;
+@group(0) @binding(2) var<storage, read> table: array<u32>;
 @group(0) @binding(4) var<storage, read> remap: array<u32>;
 @group(0) @binding(5) var planes: texture_2d_array<f32>;
 @group(0) @binding(6) var samp: sampler;
@@ -67,6 +79,14 @@ fn vs_main(v: VertexIn) -> VertexOut {
     return o;
 }
 
+fn thetas(i: u32) -> f32 {
+    return bitcast<f32>(table[table[1] + i]);
+}
+
+fn phis(i: u32) -> f32 {
+    return bitcast<f32>(table[table[2] + i]);
+}
+
 fn wrap_deg(a: f32) -> f32 {
     var w = a - 360.0 * floor(a / 360.0);
     if (w >= 360.0 || w < 0.0) {
@@ -82,7 +102,7 @@ fn phi_partition(phi: f32) -> u32 {
     loop {
         if (lo >= hi) { break; }
         let mid = (lo + hi) / 2u;
-        if (phis[mid] <= phi) { lo = mid + 1u; } else { hi = mid; }
+        if (phis(mid) <= phi) { lo = mid + 1u; } else { hi = mid; }
     }
     return lo;
 }
@@ -93,7 +113,7 @@ fn theta_partition(theta: f32) -> u32 {
     loop {
         if (lo >= hi) { break; }
         let mid = (lo + hi) / 2u;
-        if (thetas[mid] <= theta) { lo = mid + 1u; } else { hi = mid; }
+        if (thetas(mid) <= theta) { lo = mid + 1u; } else { hi = mid; }
     }
     return lo;
 }
@@ -116,16 +136,16 @@ fn phi_cell(phi: f32) -> Cell {
     var start: f32;
     var span: f32;
     if (k == 0u || k == n) {
-        let last = phis[n - 1u];
+        let last = phis(n - 1u);
         start = select(last - 360.0, last, phi >= last);
         j0 = n - 1u;
         j1 = 0u;
-        span = phis[0] + 360.0 - last;
+        span = phis(0) + 360.0 - last;
     } else {
         j0 = k - 1u;
         j1 = k;
-        start = phis[k - 1u];
-        span = phis[k] - phis[k - 1u];
+        start = phis(k - 1u);
+        span = phis(k) - phis(k - 1u);
     }
     if (!(span > 0.0)) {
         return Cell(j0, j0, 0.0);
@@ -164,18 +184,18 @@ fn grid_weights(d: vec3<f32>) -> Weights {
     var i1 = 0u;
     var tt = 0.0;
     var ring = 1.0;
-    if (theta < thetas[0]) {
-        ring = clamp(theta / thetas[0], 0.0, 1.0);
-    } else if (theta >= thetas[nt - 1u]) {
+    if (theta < thetas(0)) {
+        ring = clamp(theta / thetas(0), 0.0, 1.0);
+    } else if (theta >= thetas(nt - 1u)) {
         i0 = nt - 1u;
         i1 = nt - 1u;
     } else {
         let k = theta_partition(theta);
         i0 = max(k, 1u) - 1u;
         i1 = min(k, nt - 1u);
-        let span = thetas[i1] - thetas[i0];
+        let span = thetas(i1) - thetas(i0);
         if (span > 0.0) {
-            tt = clamp((theta - thetas[i0]) / span, 0.0, 1.0);
+            tt = clamp((theta - thetas(i0)) / span, 0.0, 1.0);
         }
     }
     let tp = pc.t;
@@ -193,6 +213,107 @@ fn grid_weights(d: vec3<f32>) -> Weights {
         pc.i1 * nt + i1,
     );
     out.pole = 1.0 - ring;
+    return out;
+}
+
+// lighting::scattered::project: the azimuthal equidistant projection onto
+// the unit disk, θ clamped to 90°; undefined directions are the zenith.
+fn project(d: vec3<f32>) -> vec2<f32> {
+    let len = length(d);
+    if (!(len > 0.0)) {
+        return vec2<f32>(0.0);
+    }
+    let u = d / len;
+    let rho = sqrt(u.x * u.x + u.y * u.y);
+    let r = min(atan2(rho, u.z), HALF_PI) / HALF_PI;
+    if (rho > 0.0) {
+        return r * vec2<f32>(u.x, u.y) / rho;
+    }
+    if (u.z > 0.0) {
+        return vec2<f32>(0.0);
+    }
+    return vec2<f32>(1.0, 0.0);
+}
+
+struct Tri3 {
+    v: vec3<u32>,
+    w: vec3<f32>,
+};
+
+fn scat_vertex(h: u32, v: u32) -> vec2<f32> {
+    let o = table[h + 1u] + 4u * v;
+    return vec2<f32>(bitcast<f32>(table[o]), bitcast<f32>(table[o + 1u]));
+}
+
+fn cross2(o: vec2<f32>, a: vec2<f32>, b: vec2<f32>) -> f32 {
+    return (a.x - o.x) * (b.y - o.y) - (a.y - o.y) * (b.x - o.x);
+}
+
+// lighting::Triangulation::weights_at.
+fn scattered_weights(p: vec2<f32>) -> Tri3 {
+    var out: Tri3;
+    out.v = vec3<u32>(0u);
+    out.w = vec3<f32>(0.0);
+    let h = table[3];
+    let nv = table[h];
+    if (nv == 0u) {
+        return out;
+    }
+    if (nv == 1u) {
+        out.w = vec3<f32>(1.0, 0.0, 0.0);
+        return out;
+    }
+    let nt = table[h + 3u];
+    if (nt > 0u) {
+        let nb = i32(table[h + 7u]);
+        let lo = bitcast<f32>(table[h + 10u]);
+        let inv = bitcast<f32>(table[h + 11u]);
+        let ix = clamp(i32(floor((p.x - lo) * inv)), 0, nb - 1);
+        let iy = clamp(i32(floor((p.y - lo) * inv)), 0, nb - 1);
+        let b = table[h + 8u] + u32(iy * nb + ix);
+        let s = table[b];
+        let e = table[b + 1u];
+        for (var k = s; k < e; k = k + 1u) {
+            let to = table[h + 4u] + 4u * table[k];
+            let tv = vec3<u32>(table[to], table[to + 1u], table[to + 2u]);
+            let a = scat_vertex(h, tv.x);
+            let bb = scat_vertex(h, tv.y);
+            let c = scat_vertex(h, tv.z);
+            let area = cross2(a, bb, c);
+            let w = vec3<f32>(cross2(p, bb, c), cross2(p, c, a), cross2(p, a, bb)) / area;
+            if (min(w.x, min(w.y, w.z)) >= -INSIDE_TOL) {
+                let wc = max(w, vec3<f32>(0.0));
+                let sum = wc.x + wc.y + wc.z;
+                if (sum > 0.0) {
+                    out.v = tv;
+                    out.w = wc / sum;
+                    return out;
+                }
+            }
+        }
+    }
+    // Outside the hull: the nearest point of the boundary.
+    let nh = table[h + 5u];
+    var best = 3.4e38;
+    for (var k = 0u; k < nh; k = k + 1u) {
+        let so = table[h + 6u] + 2u * k;
+        let va = table[so];
+        let vb = table[so + 1u];
+        let a = scat_vertex(h, va);
+        let d = scat_vertex(h, vb) - a;
+        let len2 = dot(d, d);
+        var t = 0.0;
+        if (len2 > 0.0) {
+            t = clamp(dot(p - a, d) / len2, 0.0, 1.0);
+        }
+        let q = a + t * d - p;
+        let d2 = dot(q, q);
+        if (d2 < best) {
+            best = d2;
+            out.v = vec3<u32>(va, vb, 0u);
+            out.w = vec3<f32>(1.0 - t, t, 0.0);
+        }
+    }
     return out;
 }
 
@@ -274,10 +395,38 @@ fn fs_main(f: VertexOut) -> @location(0) vec4<f32> {
         if (!(scale > 0.0)) {
             continue;
         }
-        let gw = grid_weights(lt);
         var c = vec3<f32>(0.0);
         var present = 0.0;
         var missing = 0.0;
+        if (table[0] == 1u) {
+            // Scattered: up to three vertices, each shared by its members.
+            let sw = scattered_weights(project(lt));
+            let h = table[3];
+            for (var k = 0u; k < 3u; k = k + 1u) {
+                let w = sw.w[k];
+                if (w > 0.0) {
+                    let vo = table[h + 1u] + 4u * sw.v[k];
+                    let ms = table[vo + 2u];
+                    let mc = table[vo + 3u];
+                    let share = w / f32(max(mc, 1u));
+                    for (var m = 0u; m < mc; m = m + 1u) {
+                        let layer = remap[table[ms + m]];
+                        if (layer == MISSING) {
+                            missing = missing + share;
+                        } else {
+                            c = c + share * sample_layer(layer, f.uv);
+                            present = present + share;
+                        }
+                    }
+                }
+            }
+            if (missing > 0.0 && present > 0.0) {
+                c = c / present;
+            }
+            acc = acc + c * scale;
+            continue;
+        }
+        let gw = grid_weights(lt);
         for (var k = 0u; k < 4u; k = k + 1u) {
             let w = gw.w[k];
             if (w > 0.0) {

@@ -134,6 +134,10 @@ enum Command {
     Render(abtf_inspect::render::cli::RenderArgs),
     /// List the station's inspection history (reports/history.sqlite).
     History(abtf_inspect::history::HistoryArgs),
+    /// Relighting accuracy at held-out lights (leave-one-out, virtual grid) against a PTM fit.
+    RelightEval(abtf_inspect::relight_eval::RelightEvalArgs),
+    /// Export an ABTF as a PTM_1.2 file (RGB or LRGB) for RTI viewers.
+    ExportPtm(abtf_inspect::ptm::ExportPtmArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -326,6 +330,14 @@ fn run(cli: Cli) -> Result<Outcome> {
         }
         Command::History(args) => {
             abtf_inspect::history::run_cli(&args)?;
+            Ok(Outcome::Ok)
+        }
+        Command::RelightEval(args) => {
+            abtf_inspect::relight_eval::run(&args)?;
+            Ok(Outcome::Ok)
+        }
+        Command::ExportPtm(args) => {
+            abtf_inspect::ptm::run_cli(&args)?;
             Ok(Outcome::Ok)
         }
     }

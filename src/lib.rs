@@ -17,6 +17,8 @@ pub mod image_buf;
 pub mod inspect;
 pub mod lighting;
 pub mod profile;
+pub mod ptm;
+pub mod relight_eval;
 pub mod render;
 pub mod report;
 pub mod resample;

@@ -759,3 +759,350 @@ fn cli_renders_and_names_bad_arguments() {
     );
     assert!(gif.exists());
 }
+
+/// Scattered (non-grid) ABTFs: the real photographs of samples/psm-cat (a
+/// one-sided dome, 12 lights within 40° of the axis: most directions are
+/// outside its hull) and the quick part with one situation left out (a grid
+/// minus one plane: a scattered table covering the hemisphere).
+struct ScatteredFixture {
+    _dir: tempfile::TempDir,
+    cat: PathBuf,
+    holed: PathBuf,
+}
+
+static SCATTERED: OnceLock<ScatteredFixture> = OnceLock::new();
+
+fn scattered_fixture() -> &'static ScatteredFixture {
+    SCATTERED.get_or_init(|| {
+        use abtf_inspect::abtf::{AbtfReader, write_abtf};
+        use abtf_inspect::lighting::SituationTable;
+        let dir = tempfile::tempdir().expect("temp dir");
+        let samples = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/psm-cat");
+        let rig = abtf_inspect::rig::folder::FolderRig::open(&samples, None).expect("psm-cat");
+        let cat = dir.path().join("cat.abtf");
+        let bo = BuildOptions {
+            sample_type: abtf_inspect::abtf::SampleType::F16,
+            ..BuildOptions::default()
+        };
+        build_abtf(&rig, &bo, &cat).expect("build cat");
+
+        let part = AbtfReader::open(&fixture().part).expect("part");
+        let mut header = part.header().clone();
+        let keep: Vec<usize> = (0..part.plane_count()).filter(|&k| k != 21).collect();
+        let situations = keep
+            .iter()
+            .map(|&k| header.situations.situations()[k])
+            .collect();
+        header.situations = SituationTable::new(situations);
+        assert!(
+            header.situations.grid().is_none(),
+            "holed table is scattered"
+        );
+        let planes: Vec<Vec<f32>> = keep
+            .iter()
+            .map(|&k| part.plane_f32(k).expect("plane"))
+            .collect();
+        let holed = dir.path().join("holed.abtf");
+        write_abtf(&holed, header, &planes).expect("write holed");
+        ScatteredFixture {
+            _dir: dir,
+            cat,
+            holed,
+        }
+    })
+}
+
+fn scattered_scenes(tex: &RelightTexture) -> Vec<(&'static str, Mesh, Camera, LightSet)> {
+    let (wm, hm) = tex.size_mm();
+    let r = 0.5 * wm.max(hm);
+    let plane = |t: f64, p: f64| LightSet::directional(t, p);
+    vec![
+        (
+            "plane θ20 φ70 (inside the cat hull)",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(20.0, 70.0),
+        ),
+        (
+            "plane θ60 φ30",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(60.0, 30.0),
+        ),
+        (
+            "plane zenith",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(0.0, 0.0),
+        ),
+        (
+            "plane θ50 φ250 (outside the cat hull)",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(50.0, 250.0),
+        ),
+        (
+            "plane horizon",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(89.5, 10.0),
+        ),
+        (
+            "plane below horizon",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            plane(120.0, 45.0),
+        ),
+        (
+            "plane point + directional",
+            Mesh::plane(wm, hm),
+            Camera::Top,
+            LightSet::new(vec![
+                Light::point([0.3 * wm, 0.2 * hm, 0.6 * wm], 1.0),
+                Light::directional(30.0, 100.0),
+            ]),
+        ),
+        (
+            "sphere orbit",
+            Mesh::sphere(r, 96, 48),
+            Camera::Orbit {
+                azimuth_deg: 20.0,
+                elevation_deg: 35.0,
+                distance_mm: 0.0,
+            },
+            plane(25.0, 80.0),
+        ),
+    ]
+}
+
+#[test]
+fn gpu_matches_cpu_reference_on_scattered_tables() {
+    let Some(mut g) = gpu() else { return };
+    let _lock = GPU_LOCK.lock();
+    let fx = scattered_fixture();
+    let mut c = Renderer::cpu();
+    let mut worst = (0.0f64, 0u8);
+    for path in [&fx.cat, &fx.holed] {
+        let mut tex = RelightTexture::open(path).expect("scattered ABTF");
+        assert!(
+            tex.grid().is_none(),
+            "{}: expected a scattered table",
+            path.display()
+        );
+        let exposure = abtf_inspect::render::views::auto_exposure(&mut tex).expect("exposure");
+        for (name, mesh, camera, lights) in scattered_scenes(&tex) {
+            for (w, h) in [(128, 96), (67, 45)] {
+                let spec = FrameSpec {
+                    width: w,
+                    height: h,
+                    camera,
+                    exposure,
+                    output: Output::Srgb8,
+                };
+                let fg = g
+                    .render(&mut tex, &mesh, &lights, &spec)
+                    .expect("gpu frame");
+                let fc = c
+                    .render(&mut tex, &mesh, &lights, &spec)
+                    .expect("cpu frame");
+                let (mean, max, only_one, at) = srgb_diff(&fg, &fc);
+                eprintln!(
+                    "scattered {} {name} {w}x{h} on {}: mean {mean:.4}/255, max {max}/255 at {at:?}, {only_one} px covered by one only",
+                    path.file_name().and_then(|n| n.to_str()).unwrap_or("?"),
+                    g.description()
+                );
+                assert!(mean <= 1.0, "{name} {w}x{h}: mean error {mean}/255 > 1/255");
+                assert!(
+                    max <= 4,
+                    "{name} {w}x{h}: max error {max}/255 > 4/255 at pixel {at:?}"
+                );
+                assert!(
+                    only_one as f64 <= 0.01 * f64::from(w * h),
+                    "{name} {w}x{h}: coverage differs at {only_one} px"
+                );
+                worst = (worst.0.max(mean), worst.1.max(max));
+            }
+        }
+    }
+    eprintln!(
+        "GPU vs CPU on scattered tables, worst over all scenes: mean {:.4}/255, max {}/255",
+        worst.0, worst.1
+    );
+}
+
+/// Constant planes k + 1 over scattered tables (a dome with merged
+/// near-duplicates, the psm-cat lights, a collinear set): the GPU's blend
+/// against `SituationTable::weights`, inside and outside the hull, at the
+/// zenith and below the horizon.
+#[test]
+fn gpu_scattered_weights_match_lighting_module() {
+    use abtf_inspect::lighting::{Situation, SituationTable, dir_from_angles, horizon_visibility};
+    let Some(mut g) = gpu() else { return };
+    let _lock = GPU_LOCK.lock();
+    let mut dome = Vec::new();
+    for (k, &theta) in [12.0, 33.0, 57.0, 80.0].iter().enumerate() {
+        let n = 5 + 3 * k;
+        for j in 0..n {
+            dome.push(Situation::from_angles(
+                theta,
+                360.0 * (j as f64 + 0.3 * k as f64) / n as f64,
+            ));
+        }
+    }
+    // Near-duplicates: merged (1e-6°) and kept (0.05°).
+    dome.push(Situation::from_angles(33.0 + 1e-6, 0.0));
+    dome.push(Situation::from_angles(45.0, 200.0));
+    dome.push(Situation::from_angles(45.05, 200.0));
+    let cat: Vec<Situation> = [
+        [0.403259, 0.480808, 0.778592],
+        [0.098227, 0.163712, 0.981606],
+        [-0.065483, 0.180077, 0.981470],
+        [-0.127999, 0.431998, 0.892745],
+        [-0.328606, 0.485085, 0.810377],
+        [0.098532, 0.049266, 0.993914],
+    ]
+    .iter()
+    .filter_map(|d| Situation::from_dir(glam::DVec3::from_array(*d)))
+    .collect();
+    // Collinear through the zenith (φ 120 and 300): no triangle.
+    let line: Vec<Situation> = [(35.0, 120.0), (70.0, 120.0), (10.0, 300.0)]
+        .iter()
+        .map(|&(t, p)| Situation::from_angles(t, p))
+        .collect();
+    let mesh = Mesh::plane(4.0, 4.0);
+    let mut worst = 0.0f64;
+    for (name, s) in [("dome", dome), ("cat", cat), ("line", line)] {
+        let table = SituationTable::new(s);
+        assert!(table.grid().is_none());
+        let planes = (0..table.len())
+            .map(|k| [(k + 1) as f32, 0.0, 0.0].repeat(16))
+            .collect();
+        let mut tex = RelightTexture::from_planes_table(name, 4, 4, 1.0, table.clone(), planes)
+            .expect("planes");
+        for theta in [
+            0.0, 3.0, 12.0, 20.0, 33.0, 45.02, 57.0, 70.0, 85.0, 89.5, 90.0, 110.0,
+        ] {
+            for phi in [0.0, 17.0, 90.0, 120.0, 200.0, 271.0, 359.999] {
+                let lights = LightSet::directional(theta, phi);
+                let spec = FrameSpec {
+                    output: Output::Linear,
+                    ..FrameSpec::top(1, 1, 1.0)
+                };
+                let f = g.render(&mut tex, &mesh, &lights, &spec).expect("frame");
+                let got = f64::from(linear(&f)[0]);
+                let dir = dir_from_angles(theta, phi);
+                let vis = horizon_visibility(dir);
+                let want: f64 = table
+                    .weights(dir)
+                    .expect("scattered weights")
+                    .iter()
+                    .map(|&(k, wt)| wt * (k + 1) as f64)
+                    .sum::<f64>()
+                    * vis;
+                let err = (got - want).abs() / want.max(1.0);
+                worst = worst.max(err);
+                assert!(
+                    err <= 2e-3,
+                    "{name}: θ={theta} φ={phi}: GPU blend {got}, lighting module {want}"
+                );
+            }
+        }
+    }
+    eprintln!("scattered weights, GPU vs lighting module: worst relative error {worst:.2e}");
+}
+
+#[test]
+fn scattered_upload_only_what_the_scene_needs() {
+    let Some(mut g) = gpu() else { return };
+    let _lock = GPU_LOCK.lock();
+    let fx = scattered_fixture();
+    let n = RelightTexture::open(&fx.holed)
+        .expect("holed")
+        .situation_count();
+    assert_eq!(n, 79);
+    let lights = LightSet::directional(60.0, 30.0);
+    for policy in [UploadPolicy::NeededOnly, UploadPolicy::All] {
+        let mut tex = RelightTexture::open(&fx.holed).expect("holed");
+        let (wm, hm) = tex.size_mm();
+        g.set_upload_policy(policy);
+        let spec = FrameSpec::top(128, 128, 0.02);
+        let f = g
+            .render(&mut tex, &Mesh::plane(wm, hm), &lights, &spec)
+            .expect("frame");
+        let s = f.stats;
+        eprintln!(
+            "scattered plane {policy:?}: {} layers uploaded",
+            s.uploaded_layers
+        );
+        match policy {
+            UploadPolicy::NeededOnly => assert!(
+                (1..=6).contains(&s.uploaded_layers),
+                "one light on a plane needs its triangle's planes: {s:?}"
+            ),
+            UploadPolicy::All => assert_eq!(s.uploaded_layers, n, "no pole plane: {s:?}"),
+        }
+        // The needed-only frame equals the everything-uploaded frame.
+        let f2 = g
+            .render(&mut tex, &Mesh::plane(wm, hm), &lights, &spec)
+            .expect("frame");
+        assert_eq!(f2.stats.uploaded_layers, 0, "{policy:?}: re-uploaded");
+        let cpu = Renderer::cpu()
+            .render(&mut tex, &Mesh::plane(wm, hm), &lights, &spec)
+            .expect("cpu");
+        let (mean, max, _, at) = srgb_diff(&f2, &cpu);
+        assert!(
+            mean <= 1.0 && max <= 4,
+            "{policy:?}: mean {mean} max {max} at {at:?}"
+        );
+        g.evict(&tex);
+    }
+    g.set_upload_policy(UploadPolicy::NeededOnly);
+}
+
+#[test]
+fn cpu_relights_scattered_abtfs_and_the_cli_accepts_them() {
+    let fx = scattered_fixture();
+    let mut tex = RelightTexture::open(&fx.cat).expect("cat");
+    assert_eq!(tex.situation_count(), 12);
+    let (wm, hm) = tex.size_mm();
+    let spec = FrameSpec {
+        output: Output::Linear,
+        ..FrameSpec::top(tex.width(), tex.height(), 1.0)
+    };
+    // At a capture light the relit plane is that photograph.
+    let reader = abtf_inspect::abtf::AbtfReader::open(&fx.cat).expect("reader");
+    let s = reader.header().situations.situations()[4];
+    let f = Renderer::cpu()
+        .render(
+            &mut tex,
+            &Mesh::plane(wm, hm),
+            &LightSet::directional(s.theta_deg, s.phi_deg),
+            &spec,
+        )
+        .expect("cpu");
+    let plane = reader.plane_f32(4).expect("plane");
+    let lin = linear(&f);
+    let ch = reader.header().channels as usize;
+    let mut worst = (0.0f32, 0usize);
+    for (i, px) in lin.chunks_exact(4).enumerate() {
+        let want = plane[i * ch];
+        let d = (px[0] - want).abs();
+        if d > worst.0 {
+            worst = (d, i);
+        }
+    }
+    // f16 planes; the weight at a vertex is 1 to rounding of the angles.
+    assert!(worst.0 < 2e-3, "pixel {} differs by {}", worst.1, worst.0);
+
+    let out_dir = tempfile::tempdir().expect("temp");
+    let out = out_dir.path().join("cat.png");
+    let o = bin()
+        .args(["render"])
+        .arg(&fx.cat)
+        .args(["--light", "30,120", "--backend", "cpu", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.exists());
+}

@@ -4,7 +4,9 @@
 //!
 //! Why keep a CPU renderer next to wgpu: it is the definition the GPU output
 //! is tested against (same geometry, same weights from
-//! [`crate::lighting::Grid::weights`], same sampler rule and sRGB encoder),
+//! [`crate::lighting::Grid::weights`] or, for scattered tables,
+//! [`crate::lighting::Triangulation::weights_dir`], same sampler rule and
+//! sRGB encoder),
 //! and the fallback on a machine without any adapter. It is not meant to be
 //! fast; the GPU path is.
 //!
@@ -16,7 +18,7 @@ use super::scene::{Light, Mesh};
 use super::shade;
 use super::texture::{Plane, RelightTexture};
 use super::{Frame, FrameSpec, FrameStats, Output, Pixels, RenderError};
-use crate::lighting::Grid;
+use crate::lighting::Interpolation;
 use glam::{Mat4, Vec3, Vec4};
 use rayon::prelude::*;
 use std::time::Instant;
@@ -165,12 +167,12 @@ fn frame_of(f: &Fragment) -> (Vec3, Vec3, Vec3) {
 /// reach under `lights`, with `margin_deg` of slack in θ and φ.
 pub fn needed_situations(
     gb: &GBuffer,
-    grid: &Grid,
+    interp: Interpolation<'_>,
     lights: &[Light],
     offset: (f32, f32),
     margin_deg: f64,
 ) -> (Vec<usize>, bool) {
-    let n = grid.len();
+    let n = shade::situation_count(interp);
     let (need, pole) = gb
         .frags
         .par_chunks(gb.width.max(1) as usize)
@@ -182,7 +184,7 @@ pub fn needed_situations(
                     for light in lights {
                         if let Some((l, _)) = shade::light_at(light, f.pos) {
                             let lt = shade::to_tangent(l, frame, offset);
-                            shade::mark_needed(grid, lt, margin_deg, &mut need, &mut pole);
+                            shade::mark_needed_in(interp, lt, margin_deg, &mut need, &mut pole);
                         }
                     }
                 }
@@ -218,7 +220,7 @@ pub fn needed_for_frame(
     clip_from_world: Mat4,
     spec_w: u32,
     spec_h: u32,
-    grid: &Grid,
+    interp: Interpolation<'_>,
     lights: &[Light],
     offset: (f32, f32),
 ) -> (Vec<usize>, bool) {
@@ -256,7 +258,7 @@ pub fn needed_for_frame(
             }
         }
     }
-    needed_situations(&gb, grid, lights, offset, margin)
+    needed_situations(&gb, interp, lights, offset, margin)
 }
 
 /// The CPU reference renderer (stateless; planes live in the texture).
@@ -282,10 +284,16 @@ impl CpuRenderer {
             .clip_from_world(mesh.bounds(), w as f32 / h as f32);
         let gb = rasterize(mesh, vp, w, h);
         let offset = offset_of(texture);
-        let grid = texture.grid().clone();
-        let (needed, pole) = needed_situations(&gb, &grid, &lights.lights, offset, 0.0);
+        let table = texture.table().clone();
+        // The clone shares the triangulation; the texture is borrowed
+        // mutably below to load planes.
+        let interp = table.interpolation().ok_or_else(|| RenderError::Input {
+            path: texture.label().to_path_buf(),
+            message: "no situations to interpolate".into(),
+        })?;
+        let (needed, pole) = needed_situations(&gb, interp, &lights.lights, offset, 0.0);
         let load_s = texture.ensure(&needed, pole)?;
-        let planes: Vec<Option<Plane>> = (0..grid.len())
+        let planes: Vec<Option<Plane>> = (0..table.len())
             .map(|k| texture.loaded(k).cloned())
             .collect();
         let pole_plane = texture.loaded_pole().cloned();
@@ -301,7 +309,7 @@ impl CpuRenderer {
                         continue;
                     };
                     let c = shade::shade_fragment(
-                        &grid,
+                        interp,
                         &lights.lights,
                         f.pos,
                         frame_of(f),
@@ -358,6 +366,7 @@ impl CpuRenderer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lighting::Grid;
     use crate::render::scene::Camera;
     use crate::render::{FrameSpec, LightSet};
 

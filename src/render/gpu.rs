@@ -15,6 +15,14 @@
 //! frame that needs more adds layers while there is room, else the array is
 //! rebuilt with that frame's set.
 //!
+//! The lighting table goes to the shader as one storage buffer of u32
+//! words ([`table_words`]): a 4-word header (mode, then the offsets of the
+//! grid axes or of the triangulation), then either the grid's θ and φ axes
+//! (f32 bits) or the words of
+//! [`crate::lighting::Triangulation::gpu_words`] (vertices, merged members,
+//! triangles, hull, bucket grid), so scattered tables relight on the GPU
+//! with the same lookup as the CPU.
+//!
 //! Outputs larger than the device's texture limit are rendered in tiles
 //! (the clip-space matrix is re-targeted per tile, so pixel centres land
 //! exactly where one big frame would put them). Readback rows are padded to
@@ -25,6 +33,7 @@ use super::cpu::{needed_for_frame, offset_of};
 use super::scene::{Light, Mesh, Vertex};
 use super::texture::RelightTexture;
 use super::{Backend, Frame, FrameSpec, FrameStats, LightSet, Output, Pixels, RenderError};
+use crate::lighting::{Interpolation, SituationTable};
 use glam::Mat4;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -80,8 +89,32 @@ struct Resident {
     capacity: u32,
     layer_of: HashMap<usize, u32>,
     pole_layer: Option<u32>,
-    thetas: wgpu::Buffer,
-    phis: wgpu::Buffer,
+    /// The lighting table ([`table_words`]).
+    table: wgpu::Buffer,
+}
+
+/// Words of the header of the table buffer: mode (0 grid, 1 scattered),
+/// offset of the θ axis, offset of the φ axis, offset of the triangulation.
+const TABLE_HEADER_WORDS: u32 = 4;
+
+/// The lighting table as the shader reads it (see the module docs).
+pub fn table_words(table: &SituationTable) -> Vec<u32> {
+    match table.interpolation() {
+        Some(Interpolation::Grid(g)) => {
+            let nt = g.thetas_deg.len() as u32;
+            let mut w = vec![0, TABLE_HEADER_WORDS, TABLE_HEADER_WORDS + nt, 0];
+            w.extend(g.thetas_deg.iter().map(|&t| (t as f32).to_bits()));
+            w.extend(g.phis_deg.iter().map(|&p| (p as f32).to_bits()));
+            w
+        }
+        Some(Interpolation::Scattered(t)) => {
+            let mut w = vec![1, 0, 0, TABLE_HEADER_WORDS];
+            w.extend(t.gpu_words(TABLE_HEADER_WORDS));
+            w
+        }
+        // A texture always has an interpolation; an empty grid is harmless.
+        None => vec![0, TABLE_HEADER_WORDS, TABLE_HEADER_WORDS, 0],
+    }
 }
 
 impl Resident {
@@ -251,7 +284,6 @@ impl GpuRenderer {
                 },
                 storage(1),
                 storage(2),
-                storage(3),
                 storage(4),
                 wgpu::BindGroupLayoutEntry {
                     binding: 5,
@@ -483,20 +515,11 @@ impl GpuRenderer {
                 dimension: Some(wgpu::TextureViewDimension::D2Array),
                 ..Default::default()
             });
-            let grid = texture.grid();
-            let f32s = |v: &[f64]| -> Vec<f32> { v.iter().map(|&x| x as f32).collect() };
-            let thetas = self
+            let table = self
                 .device
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("thetas"),
-                    contents: bytemuck::cast_slice(&f32s(&grid.thetas_deg)),
-                    usage: wgpu::BufferUsages::STORAGE,
-                });
-            let phis = self
-                .device
-                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("phis"),
-                    contents: bytemuck::cast_slice(&f32s(&grid.phis_deg)),
+                    label: Some("lighting table"),
+                    contents: bytemuck::cast_slice(&table_words(texture.table())),
                     usage: wgpu::BufferUsages::STORAGE,
                 });
             self.textures.insert(
@@ -507,8 +530,7 @@ impl GpuRenderer {
                     capacity,
                     layer_of: HashMap::new(),
                     pole_layer: None,
-                    thetas,
-                    phis,
+                    table,
                 },
             );
         }
@@ -661,7 +683,17 @@ impl GpuRenderer {
             .camera
             .clip_from_world(mesh.bounds(), w as f32 / h as f32);
         let offset = offset_of(texture);
-        let grid = texture.grid().clone();
+        // The clone shares the triangulation; the texture is borrowed
+        // mutably below to load planes.
+        let table = texture.table().clone();
+        let interp = table.interpolation().ok_or_else(|| RenderError::Input {
+            path: texture.label().to_path_buf(),
+            message: "no situations to interpolate".into(),
+        })?;
+        let (n_theta, n_phi, has_pole) = match interp {
+            Interpolation::Grid(g) => (g.n_theta() as u32, g.n_phi() as u32, true),
+            Interpolation::Scattered(_) => (0, 0, false),
+        };
         let (needed, pole) = match self.policy {
             UploadPolicy::NeededOnly => {
                 let key = format!(
@@ -675,13 +707,13 @@ impl GpuRenderer {
                     Some((k, n, p)) if *k == key => (n.clone(), *p),
                     _ => {
                         let (n, p) =
-                            needed_for_frame(mesh, clip, w, h, &grid, &lights.lights, offset);
+                            needed_for_frame(mesh, clip, w, h, interp, &lights.lights, offset);
                         self.last_needed = Some((key, n.clone(), p));
                         (n, p)
                     }
                 }
             }
-            UploadPolicy::All => ((0..grid.len()).collect(), true),
+            UploadPolicy::All => ((0..table.len()).collect(), has_pole),
         };
         let load_before = texture.load_seconds();
         let (uploaded_layers, uploaded_bytes, upload_s) =
@@ -693,7 +725,7 @@ impl GpuRenderer {
             .textures
             .get(&texture.id())
             .ok_or_else(|| RenderError::Gpu("resident texture vanished".into()))?;
-        let mut remap = vec![MISSING; grid.len().max(1)];
+        let mut remap = vec![MISSING; table.len().max(1)];
         for (&k, &l) in &res.layer_of {
             if let Some(slot) = remap.get_mut(k) {
                 *slot = l;
@@ -749,8 +781,8 @@ impl GpuRenderer {
             clip_from_world: Mat4::IDENTITY.to_cols_array_2d(),
             exposure: spec.exposure,
             n_lights,
-            n_theta: grid.n_theta() as u32,
-            n_phi: grid.n_phi() as u32,
+            n_theta,
+            n_phi,
             az_cos: offset.0,
             az_sin: offset.1,
             pole_layer: res.pole_layer.unwrap_or(MISSING),
@@ -885,11 +917,7 @@ impl GpuRenderer {
                 },
                 wgpu::BindGroupEntry {
                     binding: 2,
-                    resource: res.thetas.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: res.phis.as_entire_binding(),
+                    resource: res.table.as_entire_binding(),
                 },
                 wgpu::BindGroupEntry {
                     binding: 4,

@@ -6,7 +6,10 @@
 //! fragment's tangent frame (t, b = sign·(n × t), n), rotated about the
 //! normal by the texture's azimuth offset, then
 //! [`crate::lighting::Grid::weights_dir`] gives four situations and the pole
-//! plane; each is sampled bilinearly at (u, v) and the blend is scaled by
+//! plane (grid tables), or [`crate::lighting::Triangulation::weights_dir`]
+//! up to three triangulation vertices, each standing for one situation or a
+//! few merged near-duplicates (scattered tables); each is sampled
+//! bilinearly at (u, v) and the blend is scaled by
 //! [`crate::lighting::horizon_visibility`] and the light's intensity. The sum
 //! over lights times the exposure is the linear output; sRGB encoding is
 //! [`encode_srgb`].
@@ -15,7 +18,7 @@
 //! the foreshortening (see `horizon_visibility`).
 
 use super::scene::{Light, any_perpendicular};
-use crate::lighting::{Grid, GridWeights, horizon_visibility};
+use crate::lighting::{Grid, GridWeights, Interpolation, horizon_visibility};
 use glam::{DVec3, Vec3};
 
 /// The tangent frame of a fragment from its interpolated normal and tangent
@@ -77,6 +80,14 @@ pub fn to_tangent(l: Vec3, frame: (Vec3, Vec3, Vec3), offset: (f32, f32)) -> Vec
     let (x, y, z) = (l.dot(t), l.dot(b), l.dot(n));
     let (c, s) = offset;
     Vec3::new(c * x - s * y, s * x + c * y, z)
+}
+
+/// Number of situations an interpolation blends.
+pub fn situation_count(interp: Interpolation<'_>) -> usize {
+    match interp {
+        Interpolation::Grid(g) => g.len(),
+        Interpolation::Scattered(t) => t.situation_count(),
+    }
 }
 
 /// Weights of one tangent-frame light direction and the visibility factor.
@@ -172,6 +183,28 @@ pub fn mark_needed(grid: &Grid, lt: Vec3, margin_deg: f64, needed: &mut [bool], 
     }
 }
 
+/// [`mark_needed`] for any table: scattered tables mark what their
+/// triangulation can reach within `margin_deg` of arc
+/// ([`crate::lighting::Triangulation::mark_needed`]) and never the pole plane.
+pub fn mark_needed_in(
+    interp: Interpolation<'_>,
+    lt: Vec3,
+    margin_deg: f64,
+    needed: &mut [bool],
+    pole: &mut bool,
+) {
+    match interp {
+        Interpolation::Grid(g) => mark_needed(g, lt, margin_deg, needed, pole),
+        Interpolation::Scattered(t) => {
+            let d = DVec3::new(f64::from(lt.x), f64::from(lt.y), f64::from(lt.z));
+            if horizon_visibility(d) <= 0.0 {
+                return;
+            }
+            t.mark_needed(d, margin_deg.max(0.0).to_radians(), needed);
+        }
+    }
+}
+
 /// All four corners of the grid cell holding (θ, φ) (θ clamped to the rings).
 fn cell_corners(grid: &Grid, theta: f64, phi: f64) -> [Option<usize>; 4] {
     let th = &grid.thetas_deg;
@@ -207,7 +240,7 @@ fn cell_corners(grid: &Grid, theta: f64, phi: f64) -> [Option<usize>; 4] {
     reason = "the fragment inputs, as the shader takes them"
 )]
 pub fn shade_fragment<'a>(
-    grid: &Grid,
+    interp: Interpolation<'_>,
     lights: &[Light],
     pos: Vec3,
     frame: (Vec3, Vec3, Vec3),
@@ -223,27 +256,48 @@ pub fn shade_fragment<'a>(
             continue;
         };
         let lt = to_tangent(l, frame, offset);
-        let (gw, vis) = weights(grid, lt);
-        let scale = vis * intensity;
+        let d = DVec3::new(f64::from(lt.x), f64::from(lt.y), f64::from(lt.z));
+        let scale = horizon_visibility(d) as f32 * intensity;
         if scale.is_nan() || scale <= 0.0 {
             continue;
         }
         let mut c = [0.0f32; 3];
-        for (&k, &w) in gw.idx.iter().zip(gw.w.iter()) {
-            if w <= 0.0 {
-                continue;
-            }
-            if let Some(p) = plane(k as usize) {
-                let s = bilinear(p, size.0, size.1, uv);
-                for i in 0..3 {
-                    c[i] += w as f32 * s[i];
-                }
-            }
-        }
-        if let (true, Some(p)) = (gw.pole > 0.0, pole) {
+        let mut add = |p: &[f32], w: f32| {
             let s = bilinear(p, size.0, size.1, uv);
             for i in 0..3 {
-                c[i] += gw.pole as f32 * s[i];
+                c[i] += w * s[i];
+            }
+        };
+        match interp {
+            Interpolation::Grid(grid) => {
+                let gw = grid.weights_dir(d);
+                for (&k, &w) in gw.idx.iter().zip(gw.w.iter()) {
+                    if w <= 0.0 {
+                        continue;
+                    }
+                    if let Some(p) = plane(k as usize) {
+                        add(p, w as f32);
+                    }
+                }
+                if let (true, Some(p)) = (gw.pole > 0.0, pole) {
+                    add(p, gw.pole as f32);
+                }
+            }
+            Interpolation::Scattered(tri) => {
+                // Each vertex's weight is shared by its (merged) situations.
+                let sw = tri.weights_dir(d);
+                for (&v, &w) in sw.vert.iter().zip(sw.w.iter()) {
+                    if w <= 0.0 {
+                        continue;
+                    }
+                    let members = tri.members(v as usize);
+                    let share = w as f32 / members.len().max(1) as f32;
+                    for &k in members {
+                        if let Some(p) = plane(k as usize) {
+                            add(p, share);
+                        }
+                    }
+                }
             }
         }
         for i in 0..3 {

@@ -9,13 +9,14 @@
 //! Planes are held as RGB f32 (grey ABTFs are expanded), non-finite samples
 //! replaced by 0 so that no NaN can reach a pixel. The pole plane (the mean
 //! of the first θ ring, see [`crate::lighting`]) is built from the loaded
-//! ring-0 planes on first use.
+//! ring-0 planes on first use; it exists for grid tables only, scattered
+//! (dome) tables interpolate over their triangulation and need none.
 
 use super::RenderError;
 use crate::abtf::AbtfReader;
 use crate::image_buf::ImageF32;
 use crate::inspect::register::{Rigid, warp_rigid_into};
-use crate::lighting::Grid;
+use crate::lighting::{Grid, Interpolation, SituationTable};
 use crate::profile::Resample;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -45,10 +46,12 @@ pub struct RelightTexture {
     width: u32,
     height: u32,
     mm_per_px: f64,
-    grid: Grid,
+    table: SituationTable,
     source: Source,
     planes: HashMap<usize, Plane>,
     pole: Option<Plane>,
+    /// The blend at the zenith, for scattered tables (grids use the pole plane).
+    zenith: Option<Plane>,
     /// Pixels whose value is real in every loaded plane (false where a warp
     /// left no source or a sample was not finite).
     valid: Option<Vec<bool>>,
@@ -62,21 +65,14 @@ impl std::fmt::Debug for RelightTexture {
             .field("label", &self.label)
             .field("width", &self.width)
             .field("height", &self.height)
-            .field("situations", &self.grid.len())
+            .field("situations", &self.table.len())
             .field("loaded", &self.planes.len())
             .finish()
     }
 }
 
-fn grid_of(reader: &AbtfReader) -> Result<Grid, RenderError> {
-    reader
-        .header()
-        .situations
-        .grid()
-        .cloned()
-        .ok_or_else(|| RenderError::NotAGrid {
-            path: reader.path().to_path_buf(),
-        })
+fn table_of(reader: &AbtfReader) -> SituationTable {
+    reader.header().situations.clone()
 }
 
 impl RelightTexture {
@@ -85,15 +81,15 @@ impl RelightTexture {
         width: u32,
         height: u32,
         mm_per_px: f64,
-        grid: Grid,
+        table: SituationTable,
         source: Source,
     ) -> Result<Self, RenderError> {
-        if width == 0 || height == 0 || grid.is_empty() {
+        if width == 0 || height == 0 || table.interpolation().is_none() {
             return Err(RenderError::Input {
                 path: label,
                 message: format!(
                     "{width}x{height} with {} situations: nothing to render",
-                    grid.len()
+                    table.len()
                 ),
             });
         }
@@ -108,17 +104,18 @@ impl RelightTexture {
             width,
             height,
             mm_per_px,
-            grid,
+            table,
             source,
             planes: HashMap::new(),
             pole: None,
+            zenith: None,
             valid: None,
             azimuth_offset_deg: 0.0,
             load_s: 0.0,
         })
     }
 
-    /// An ABTF file (a grid table; scattered tables are an error until issue 7).
+    /// An ABTF file (a grid or a scattered table).
     pub fn open(path: &Path) -> Result<Self, RenderError> {
         let reader = AbtfReader::open(path).map_err(|source| RenderError::Abtf {
             path: path.to_path_buf(),
@@ -134,7 +131,7 @@ impl RelightTexture {
 
     /// An already opened ABTF.
     pub fn from_reader(reader: AbtfReader) -> Result<Self, RenderError> {
-        let grid = grid_of(&reader)?;
+        let grid = table_of(&reader);
         let h = reader.header();
         let (w, hh, mm) = (h.width, h.height, h.mm_per_px);
         Self::with_source(
@@ -155,7 +152,7 @@ impl RelightTexture {
         golden_from_sample: Rigid,
         gains: Option<Vec<f64>>,
     ) -> Result<Self, RenderError> {
-        let grid = grid_of(&reader)?;
+        let grid = table_of(&reader);
         let h = reader.header();
         let (w, hh, mm) = (h.width, h.height, h.mm_per_px);
         let n = reader.plane_count();
@@ -187,12 +184,25 @@ impl RelightTexture {
         grid: Grid,
         planes: Vec<Vec<f32>>,
     ) -> Result<Self, RenderError> {
+        let table = SituationTable::from_grid(&grid.thetas_deg, &grid.phis_deg);
+        Self::from_planes_table(label, width, height, mm_per_px, table, planes)
+    }
+
+    /// In-memory planes in the order of `table` (a grid or scattered).
+    pub fn from_planes_table(
+        label: impl Into<PathBuf>,
+        width: u32,
+        height: u32,
+        mm_per_px: f64,
+        table: SituationTable,
+        planes: Vec<Vec<f32>>,
+    ) -> Result<Self, RenderError> {
         let label = label.into();
         let n = width as usize * height as usize * 3;
-        if planes.len() != grid.len() {
+        if planes.len() != table.len() {
             return Err(RenderError::Input {
                 path: label,
-                message: format!("{} planes for {} situations", planes.len(), grid.len()),
+                message: format!("{} planes for {} situations", planes.len(), table.len()),
             });
         }
         if let Some((k, p)) = planes.iter().enumerate().find(|(_, p)| p.len() != n) {
@@ -213,7 +223,7 @@ impl RelightTexture {
             width,
             height,
             mm_per_px,
-            grid,
+            table,
             Source::Memory(planes),
         )
     }
@@ -260,13 +270,29 @@ impl RelightTexture {
         )
     }
 
-    pub fn grid(&self) -> &Grid {
-        &self.grid
+    /// The grid, for grid tables.
+    pub fn grid(&self) -> Option<&Grid> {
+        self.table.grid()
+    }
+
+    /// The situations.
+    pub fn table(&self) -> &SituationTable {
+        &self.table
+    }
+
+    /// How the situations interpolate (a constructed texture always has one).
+    pub fn interpolation(&self) -> Result<Interpolation<'_>, RenderError> {
+        self.table
+            .interpolation()
+            .ok_or_else(|| RenderError::Input {
+                path: self.label.clone(),
+                message: "no situations to interpolate".into(),
+            })
     }
 
     /// Number of situations.
     pub fn situation_count(&self) -> usize {
-        self.grid.len()
+        self.table.len()
     }
 
     /// Seconds spent loading planes so far.
@@ -289,12 +315,12 @@ impl RelightTexture {
         if let Some(p) = self.planes.get(&k) {
             return Ok(p.clone());
         }
-        if k >= self.grid.len() {
+        if k >= self.table.len() {
             return Err(RenderError::Input {
                 path: self.label.clone(),
                 message: format!(
                     "situation {k} out of range ({} situations)",
-                    self.grid.len()
+                    self.table.len()
                 ),
             });
         }
@@ -310,16 +336,23 @@ impl RelightTexture {
         self.planes.get(&k)
     }
 
-    /// The pole plane (mean of the first θ ring), building it if needed.
+    /// The pole plane (mean of the first θ ring), building it if needed;
+    /// an error for scattered tables, which have none.
     pub fn pole_plane(&mut self) -> Result<Plane, RenderError> {
         if let Some(p) = &self.pole {
             return Ok(p.clone());
         }
-        let n_phi = self.grid.n_phi();
+        let Some(grid) = self.table.grid().cloned() else {
+            return Err(RenderError::Input {
+                path: self.label.clone(),
+                message: "scattered situations have no pole plane".into(),
+            });
+        };
+        let n_phi = grid.n_phi();
         let n = self.width as usize * self.height as usize * 3;
         let mut acc = vec![0.0f64; n];
         for iphi in 0..n_phi {
-            let k = self.grid.index(0, iphi);
+            let k = grid.index(0, iphi);
             let p = self.plane(k)?;
             for (a, &v) in acc.iter_mut().zip(p.iter()) {
                 *a += f64::from(v);
@@ -332,6 +365,36 @@ impl RelightTexture {
             .collect::<Vec<_>>()
             .into();
         self.pole = Some(p.clone());
+        Ok(p)
+    }
+
+    /// The texture lit from the zenith: the pole plane of a grid, the
+    /// triangulation's blend at θ = 0 for a scattered table (built on first
+    /// use). What automatic exposure looks at.
+    pub fn zenith_plane(&mut self) -> Result<Plane, RenderError> {
+        if self.table.grid().is_some() {
+            return self.pole_plane();
+        }
+        if let Some(p) = &self.zenith {
+            return Ok(p.clone());
+        }
+        let weights = self
+            .table
+            .weights(glam::DVec3::Z)
+            .ok_or_else(|| RenderError::Input {
+                path: self.label.clone(),
+                message: "no situations to interpolate".into(),
+            })?;
+        let n = self.width as usize * self.height as usize * 3;
+        let mut acc = vec![0.0f64; n];
+        for (k, w) in weights {
+            let p = self.plane(k)?;
+            for (a, &v) in acc.iter_mut().zip(p.iter()) {
+                *a += w * f64::from(v);
+            }
+        }
+        let p: Plane = acc.iter().map(|&a| a as f32).collect::<Vec<_>>().into();
+        self.zenith = Some(p.clone());
         Ok(p)
     }
 
@@ -357,6 +420,7 @@ impl RelightTexture {
     pub fn release(&mut self) {
         self.planes.clear();
         self.pole = None;
+        self.zenith = None;
     }
 
     fn load(&mut self, k: usize) -> Result<Plane, RenderError> {
@@ -482,5 +546,33 @@ mod tests {
         assert_eq!(pole[1], 2.0, "(1 + 3) / 2");
         assert!(t.plane(9).is_err());
         assert!(RelightTexture::from_planes("mem", 2, 2, 0.1, g, vec![mk(1.0)]).is_err());
+    }
+
+    #[test]
+    fn scattered_tables_load_and_have_no_pole_plane() {
+        use crate::lighting::Situation;
+        let table = SituationTable::new(vec![
+            Situation::from_angles(20.0, 10.0),
+            Situation::from_angles(40.0, 130.0),
+            Situation::from_angles(30.0, 250.0),
+        ]);
+        assert!(table.grid().is_none());
+        let mk = |v: f32| vec![v; 2 * 2 * 3];
+        let mut t = RelightTexture::from_planes_table(
+            "dome",
+            2,
+            2,
+            0.1,
+            table.clone(),
+            vec![mk(1.0), mk(2.0), mk(3.0)],
+        )
+        .expect("scattered planes");
+        assert!(t.grid().is_none());
+        assert!(matches!(t.interpolation(), Ok(Interpolation::Scattered(_))));
+        assert_eq!(t.plane(2).expect("plane")[0], 3.0);
+        let e = t.pole_plane().unwrap_err().to_string();
+        assert!(e.contains("dome") && e.contains("pole"), "{e}");
+        let empty = SituationTable::new(Vec::new());
+        assert!(RelightTexture::from_planes_table("e", 2, 2, 0.1, empty, vec![]).is_err());
     }
 }

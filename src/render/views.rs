@@ -693,10 +693,11 @@ impl Comparison {
 }
 
 /// Exposure that maps the 99th percentile of the pole plane's brightest
-/// channel to 0.8 of display white: the part as seen from near the zenith
-/// fills the display range, highlights under grazing light may clip.
+/// channel (for scattered tables: the blend at the zenith) to 0.8 of
+/// display white: the part as seen from near the zenith fills the display
+/// range, highlights under grazing light may clip.
 pub fn auto_exposure(texture: &mut RelightTexture) -> Result<f32, RenderError> {
-    let pole = texture.pole_plane()?;
+    let pole = texture.zenith_plane()?;
     let mut m: Vec<f32> = pole
         .chunks_exact(3)
         .map(|c| c[0].max(c[1]).max(c[2]))

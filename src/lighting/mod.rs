@@ -19,8 +19,19 @@
 //! interpolate towards. Using the mean of the first ring as a virtual zenith
 //! makes the weights continuous at θ = 0 (where φ is undefined) instead of
 //! snapping to whichever φ the direction happened to round to.
+//!
+//! Tables that are not a grid (dome and `.lp` captures) interpolate over a
+//! Delaunay triangulation of their projected directions instead
+//! ([`scattered`], `docs/scattered.md`); [`SituationTable::weights`] and
+//! [`SituationTable::interpolation`] pick the right one, so inspection and
+//! both renderers share it.
+
+pub mod scattered;
+
+pub use scattered::{ScatteredWeights, Triangulation};
 
 use glam::DVec3;
+use std::sync::{Arc, OnceLock};
 
 /// One lighting situation: where the light came from, in the part's
 /// (ABTF) tangent frame.
@@ -62,11 +73,30 @@ pub struct Grid {
     pub phis_deg: Vec<f64>,
 }
 
-/// The situations of one ABTF, and the grid they form if they form one.
-#[derive(Debug, Clone, PartialEq)]
+/// The situations of one ABTF, and the grid they form if they form one
+/// (otherwise their triangulation, built on first use).
+#[derive(Debug, Clone)]
 pub struct SituationTable {
     situations: Vec<Situation>,
     grid: Option<Grid>,
+    /// Built lazily for non-grid tables (readers construct tables they may
+    /// never interpolate over); not part of equality.
+    scattered: OnceLock<Arc<Triangulation>>,
+}
+
+impl PartialEq for SituationTable {
+    fn eq(&self, other: &Self) -> bool {
+        self.situations == other.situations && self.grid == other.grid
+    }
+}
+
+/// How a table interpolates between its situations.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Interpolation<'a> {
+    /// A θ × φ grid: [`Grid::weights`] (bilinear, pole plane).
+    Grid(&'a Grid),
+    /// Scattered directions: [`Triangulation::weights_dir`] (barycentric).
+    Scattered(&'a Triangulation),
 }
 
 /// Wrap an angle in degrees into [0, 360).
@@ -401,7 +431,11 @@ impl SituationTable {
     /// A table in the given order; detects whether it is a φ-major grid.
     pub fn new(situations: Vec<Situation>) -> Self {
         let grid = detect_grid(&situations);
-        Self { situations, grid }
+        Self {
+            situations,
+            grid,
+            scattered: OnceLock::new(),
+        }
     }
 
     /// The full grid θ × φ in φ-major order.
@@ -471,14 +505,40 @@ impl SituationTable {
         self.grid.as_ref()
     }
 
-    /// Per-situation interpolation weights of a light direction (see
-    /// [`Grid::weights`]): distinct indices in ascending order, weights > 0
-    /// summing to 1. `None` when the table is not a grid: interpolation over
-    /// scattered (dome-form) tables needs a triangulation of the sphere,
-    /// which is a later issue.
+    /// The triangulation of a table that is not a grid (built on first
+    /// call); `None` for grid and empty tables.
+    pub fn triangulation(&self) -> Option<&Triangulation> {
+        if self.grid.is_some() || self.situations.is_empty() {
+            return None;
+        }
+        Some(
+            self.scattered
+                .get_or_init(|| Arc::new(Triangulation::new(&self.situations))),
+        )
+    }
+
+    /// How this table interpolates; `None` when it is empty.
+    pub fn interpolation(&self) -> Option<Interpolation<'_>> {
+        match &self.grid {
+            Some(g) => Some(Interpolation::Grid(g)),
+            None => self.triangulation().map(Interpolation::Scattered),
+        }
+    }
+
+    /// Per-situation interpolation weights of a light direction: distinct
+    /// indices in ascending order, weights > 0 summing to 1. Grid tables use
+    /// [`Grid::weights`], others their [`Triangulation`] (barycentric inside
+    /// the hull, the nearest hull point outside it; see
+    /// [`scattered`]). `None` when the table is empty (or no situation has a
+    /// finite direction).
     pub fn weights(&self, dir: DVec3) -> Option<Vec<(usize, f64)>> {
-        let grid = self.grid.as_ref()?;
-        let mut out: Vec<(usize, f64)> = grid.weights_dir(dir).expand(grid).collect();
+        let mut out: Vec<(usize, f64)> = match self.interpolation()? {
+            Interpolation::Grid(grid) => grid.weights_dir(dir).expand(grid).collect(),
+            Interpolation::Scattered(t) => t.weights_dir(dir).expand(t).collect(),
+        };
+        if out.is_empty() {
+            return None;
+        }
         out.sort_by_key(|&(i, _)| i);
         let mut merged: Vec<(usize, f64)> = Vec::with_capacity(out.len());
         for (i, w) in out {
@@ -776,7 +836,7 @@ mod tests {
     }
 
     #[test]
-    fn table_weights_merge_and_scattered_is_none() {
+    fn table_weights_merge_grid_and_scattered() {
         let g = quick_grid();
         let table = SituationTable::from_grid(&g.thetas_deg, &g.phis_deg);
         let w = table
@@ -800,7 +860,16 @@ mod tests {
             Situation::from_angles(20.0, 100.0),
         ]);
         assert!(scattered.grid().is_none());
-        assert!(scattered.weights(DVec3::Z).is_none());
+        // Scattered: the triangulation's weights, exact at a situation.
+        let w = scattered
+            .weights(dir_from_angles(50.0, 200.0))
+            .expect("scattered table has weights");
+        assert_eq!(w, vec![(1, 1.0)]);
+        let w = scattered.weights(DVec3::Z).expect("weights");
+        let sum: f64 = w.iter().map(|x| x.1).sum();
+        assert!((sum - 1.0).abs() < 1e-12, "zenith: {w:?}");
+        assert_eq!(scattered.clone(), scattered, "equality ignores the cache");
+        assert!(SituationTable::new(Vec::new()).weights(DVec3::Z).is_none());
     }
 
     #[test]
