@@ -7,7 +7,7 @@
 use crate::history::{HistoryFilter, HistoryRecord};
 use crate::rig::sim::DefectKind;
 use crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Profiles the station offers (shipped profiles; F2 cycles).
 pub const PROFILES: [&str; 3] = ["default", "quick", "line-512"];
@@ -37,6 +37,9 @@ pub struct StationPaths {
     /// Capture folders of good parts for a new golden model (golden screen
     /// **B** with capture folders): `<root>/station/golden-inbox/<part>/`.
     pub golden_inbox: PathBuf,
+    /// The station's own profiles (`*.toml`), offered after the shipped
+    /// ones: `<root>/station/profiles/`.
+    pub profiles_dir: PathBuf,
 }
 
 impl StationPaths {
@@ -46,6 +49,7 @@ impl StationPaths {
             db: reports_root.join(crate::history::DB_FILE),
             inbox: reports_root.join("station").join("inbox"),
             golden_inbox: reports_root.join("station").join("golden-inbox"),
+            profiles_dir: reports_root.join("station").join("profiles"),
             reports_root,
         }
     }
@@ -277,13 +281,71 @@ pub enum Level {
     Error,
 }
 
+/// A profile the station offers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StationProfile {
+    /// Shown in the settings line; names the golden model folder.
+    pub name: String,
+    /// A shipped profile's name, or the path of a profile file.
+    pub spec: String,
+}
+
+impl StationProfile {
+    /// The shipped profiles, in F2 order.
+    pub fn builtin() -> Vec<Self> {
+        PROFILES
+            .iter()
+            .map(|p| Self {
+                name: p.to_string(),
+                spec: p.to_string(),
+            })
+            .collect()
+    }
+
+    /// The shipped profiles, then every `*.toml` in `dir` by file name (a
+    /// file named like a shipped profile is offered as `<name> (file)` so
+    /// the two golden models stay apart). A missing folder adds nothing.
+    pub fn discover(dir: &Path) -> Vec<Self> {
+        let mut out = Self::builtin();
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .map(|e| e.path())
+                    .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "toml"))
+                    .collect()
+            })
+            .unwrap_or_default();
+        files.sort();
+        for f in files {
+            let Some(stem) = f.file_stem().map(|s| s.to_string_lossy().into_owned()) else {
+                continue;
+            };
+            let name = if PROFILES.contains(&stem.as_str()) {
+                format!("{stem} (file)")
+            } else {
+                stem
+            };
+            out.push(Self {
+                name,
+                spec: f.display().to_string(),
+            });
+        }
+        out
+    }
+}
+
 /// The whole station.
 #[derive(Debug, Clone, PartialEq)]
 pub struct App {
     pub paths: StationPaths,
     pub screen: Screen,
-    /// Index into [`PROFILES`].
+    /// Index into [`App::profiles`].
     pub profile: usize,
+    /// The profiles F2 cycles through: the shipped ones ([`PROFILES`]),
+    /// then the quality engineer's `*.toml` files in
+    /// [`StationPaths::profiles_dir`] (a hardware rig's `[rig.command]`
+    /// lives in such a profile).
+    pub profiles: Vec<StationProfile>,
     /// Defect the virtual rig puts on the next part (F3 cycles).
     pub defect: Option<DefectKind>,
     /// Where parts are scanned from (F8 toggles).
@@ -420,6 +482,7 @@ impl App {
             paths,
             screen: Screen::Station,
             profile: 0,
+            profiles: StationProfile::builtin(),
             defect: None,
             rig: Rig::Virtual,
             part_input: String::new(),
@@ -435,8 +498,21 @@ impl App {
         }
     }
 
-    pub fn profile_name(&self) -> &'static str {
-        PROFILES[self.profile % PROFILES.len()]
+    /// The selected profile's name (shown, and naming its golden model).
+    pub fn profile_name(&self) -> &str {
+        match self.profiles.get(self.profile) {
+            Some(p) => &p.name,
+            None => PROFILES[0],
+        }
+    }
+
+    /// What [`crate::profile::Profile::resolve`] takes for the selected
+    /// profile: a shipped name or the file's path.
+    pub fn profile_spec(&self) -> String {
+        match self.profiles.get(self.profile) {
+            Some(p) => p.spec.clone(),
+            None => PROFILES[0].to_string(),
+        }
     }
 
     pub fn golden_dir(&self) -> PathBuf {
@@ -603,7 +679,7 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
             });
             vec![Command::Inspect(InspectRequest {
                 part_id: part,
-                profile: app.profile_name().to_string(),
+                profile: app.profile_spec(),
                 golden_dir: app.golden_dir(),
                 rig: app.rig,
                 defect: match app.rig {
@@ -621,7 +697,7 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                 app.set_status(Level::Warn, "cannot change the profile while a job runs");
                 return vec![];
             }
-            app.profile = (app.profile + 1) % PROFILES.len();
+            app.profile = (app.profile + 1) % app.profiles.len().max(1);
             app.golden = GoldenState::default();
             app.passed_scans.clear();
             vec![Command::LoadGolden(app.golden_dir())]
@@ -695,7 +771,7 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                 total: 0,
             });
             vec![Command::ExtendGolden {
-                profile: app.profile_name().to_string(),
+                profile: app.profile_spec(),
                 golden_dir: app.golden_dir(),
                 scans,
             }]
@@ -777,7 +853,7 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 total: 0,
             });
             vec![Command::BuildGolden {
-                profile: app.profile_name().to_string(),
+                profile: app.profile_spec(),
                 golden_dir: app.golden_dir(),
                 parts: GOLDEN_BUILD_PARTS,
                 rig: app.rig,
@@ -809,7 +885,7 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 total: 0,
             });
             vec![Command::ExtendGolden {
-                profile: app.profile_name().to_string(),
+                profile: app.profile_spec(),
                 golden_dir: app.golden_dir(),
                 scans,
             }]
@@ -1182,6 +1258,39 @@ pub(crate) mod tests {
             RunSummary::default(),
             "a cancelled scan is not counted"
         );
+    }
+
+    #[test]
+    fn station_profiles_are_the_shipped_ones_then_the_stations_files() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("line-a.toml"), "").unwrap();
+        std::fs::write(dir.path().join("quick.toml"), "").unwrap();
+        std::fs::write(dir.path().join("notes.txt"), "").unwrap();
+        let ps = StationProfile::discover(dir.path());
+        let names: Vec<&str> = ps.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["default", "quick", "line-512", "line-a", "quick (file)"]
+        );
+        assert!(ps[3].spec.ends_with("line-a.toml"), "{:?}", ps[3]);
+        assert_eq!(ps[1].spec, "quick");
+        assert_eq!(
+            StationProfile::discover(&dir.path().join("missing")).len(),
+            3
+        );
+        // F2 cycles through all of them; commands carry the file's path,
+        // the golden model is named by the profile's name.
+        let mut app = App::new(StationPaths::new(PathBuf::from("r")));
+        app.profiles = ps;
+        for _ in 0..3 {
+            update(&mut app, key(KeyCode::F(2)));
+        }
+        assert_eq!(app.profile_name(), "line-a");
+        assert!(app.profile_spec().ends_with("line-a.toml"));
+        assert_eq!(app.golden_dir(), PathBuf::from("r/station/golden-line-a"));
+        update(&mut app, key(KeyCode::F(2)));
+        update(&mut app, key(KeyCode::F(2)));
+        assert_eq!(app.profile_name(), "default", "wraps");
     }
 
     #[test]

@@ -45,7 +45,8 @@ pub struct TuiOptions {
     /// Reports, the history database and the station's work files
     /// (default `reports`).
     pub reports_root: PathBuf,
-    /// The profile selected at start (one of [`app::PROFILES`]).
+    /// The profile selected at start: a shipped name ([`app::PROFILES`]) or
+    /// one of the station's profile files (`station/profiles/*.toml`).
     pub profile: String,
 }
 
@@ -63,7 +64,9 @@ impl Default for TuiOptions {
 pub enum TuiError {
     #[error("terminal: {0}")]
     Terminal(#[from] std::io::Error),
-    #[error("unknown profile {0:?} for the station (expected one of default, quick, line-512)")]
+    #[error(
+        "unknown profile {0:?} for the station (expected default, quick, line-512 or a file in station/profiles/)"
+    )]
     Profile(String),
 }
 
@@ -327,12 +330,14 @@ impl Drop for TerminalGuard {
 
 /// Open the station on the real terminal and run until the operator quits.
 pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
-    let profile = app::PROFILES
-        .iter()
-        .position(|p| *p == opts.profile)
-        .ok_or_else(|| TuiError::Profile(opts.profile.clone()))?;
     let paths = StationPaths::new(opts.reports_root.clone());
+    let profiles = app::StationProfile::discover(&paths.profiles_dir);
+    let profile = profiles
+        .iter()
+        .position(|p| p.name == opts.profile || p.spec == opts.profile)
+        .ok_or_else(|| TuiError::Profile(opts.profile.clone()))?;
     let mut app = App::new(paths.clone());
+    app.profiles = profiles;
     app.profile = profile;
 
     // A panic on the UI thread: restore the terminal before the message so
