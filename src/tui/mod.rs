@@ -363,11 +363,10 @@ pub fn run(opts: &TuiOptions) -> Result<(), TuiError> {
     let backend = ratatui::backend::CrosstermBackend::new(std::io::stdout());
     let mut terminal: Terminal<ratatui::backend::CrosstermBackend<Stdout>> =
         Terminal::new(backend)?;
-    // Show the station at once, then ask the terminal for a graphics
-    // protocol: its answer arrives on standard input, so this must come
-    // before the loop starts reading keys.
-    terminal.clear()?;
-    terminal.draw(|f| ui::draw(f, &app))?;
+    // Ask the terminal for a graphics protocol before the first frame: its
+    // answer arrives on standard input, so this must come before the loop
+    // reads keys, and an operator who sees the station may type at once
+    // (keys typed during the query would be lost).
     let mode = match graphics::GraphicsMode::from_env() {
         Ok(m) => m,
         Err(msg) => {
