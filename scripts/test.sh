@@ -6,6 +6,7 @@
 #   mesa-vulkan-drivers lavapipe, the software Vulkan adapter the render tests use
 #   chromium            headless browser test of the HTML report
 #   tmux                end-to-end test of the operator TUI
+#   python3-numpy       the peer baseline of `bench` (tests/bench.rs checks it agrees)
 #
 # When the packages are present, the tests that need them are required to run
 # (ABTF_REQUIRE_GPU_ADAPTER, ABTF_REQUIRE_BROWSER, ABTF_REQUIRE_TMUX); without them those tests
@@ -22,6 +23,7 @@ command -v python3 >/dev/null 2>&1 || need+=(python3)
 have_lavapipe || need+=(mesa-vulkan-drivers)
 have_chromium || need+=(chromium)
 have_tmux || need+=(tmux)
+python3 -c 'import numpy' >/dev/null 2>&1 || need+=(python3-numpy)
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     apt-get update -qq

@@ -52,12 +52,17 @@ enum Command {
         /// Defect to inject on the virtual rig, KIND[:key=val,...]; repeatable.
         #[arg(long = "defect")]
         defects: Vec<String>,
-        /// Also write the raw images as a capture folder.
+        /// Also write the raw images as a capture folder (for --rig command:
+        /// the capture folder, default OUT with the extension .captures).
         #[arg(long)]
         keep_captures: Option<PathBuf>,
         /// Write the virtual rig's ground-truth defect mask (ABTF frame) here.
         #[arg(long)]
         truth: Option<PathBuf>,
+        /// Continue an interrupted scan in its capture folder (--rig command,
+        /// or --rig sim with --keep-captures); see docs/rigs.md.
+        #[arg(long)]
+        resume: bool,
         #[arg(long)]
         out: PathBuf,
     },
@@ -121,6 +126,8 @@ enum Command {
     },
     /// Accuracy benchmark on the virtual rig: multi-light against two single-image baselines.
     Eval(abtf_inspect::eval::EvalArgs),
+    /// Run time against error for every knob, the NumPy baseline and the stability suite.
+    Bench(abtf_inspect::bench::BenchArgs),
     /// Write the HTML + CSV report of a compare results folder.
     Report(abtf_inspect::report::ReportArgs),
     /// Header, situations, size and checksums of an ABTF file.
@@ -134,6 +141,8 @@ enum Command {
     Render(abtf_inspect::render::cli::RenderArgs),
     /// List the station's inspection history (reports/history.sqlite).
     History(abtf_inspect::history::HistoryArgs),
+    /// Calibrate the rig: turntable rotation centre, chrome-sphere light directions.
+    Calibrate(abtf_inspect::calibrate::CalibrateArgs),
     /// Relighting accuracy at held-out lights (leave-one-out, virtual grid) against a PTM fit.
     RelightEval(abtf_inspect::relight_eval::RelightEvalArgs),
     /// Export an ABTF as a PTM_1.2 file (RGB or LRGB) for RTI viewers.
@@ -217,6 +226,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             defects,
             keep_captures,
             truth,
+            resume,
             out,
         } => {
             let profile = load_profile(&profile)?;
@@ -229,6 +239,7 @@ fn run(cli: Cli) -> Result<Outcome> {
                 keep_captures.as_deref(),
                 truth.as_deref(),
                 &out,
+                resume,
             )?;
             print_build(&report);
             Ok(Outcome::Ok)
@@ -315,6 +326,10 @@ fn run(cli: Cli) -> Result<Outcome> {
             abtf_inspect::eval::run(&args)?;
             Ok(Outcome::Ok)
         }
+        Command::Bench(args) => {
+            abtf_inspect::bench::run(&args)?;
+            Ok(Outcome::Ok)
+        }
         Command::Report(args) => {
             abtf_inspect::report::run_cli(&args)?;
             Ok(Outcome::Ok)
@@ -330,6 +345,10 @@ fn run(cli: Cli) -> Result<Outcome> {
         }
         Command::History(args) => {
             abtf_inspect::history::run_cli(&args)?;
+            Ok(Outcome::Ok)
+        }
+        Command::Calibrate(args) => {
+            abtf_inspect::calibrate::run_cli(&args)?;
             Ok(Outcome::Ok)
         }
         Command::RelightEval(args) => {
@@ -385,6 +404,7 @@ fn scan(
     keep_captures: Option<&Path>,
     truth: Option<&Path>,
     out: &Path,
+    resume: bool,
 ) -> Result<BuildReport> {
     let opts = build_options(Some(profile));
     if rig == "sim" {
@@ -419,18 +439,41 @@ fn scan(
                 .save(path)
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
-        build_from(&sim, &opts, keep_captures, out)
+        if let Some(dir) = keep_captures {
+            use abtf_inspect::rig::scan;
+            let id = scan::sim_identity(profile, part, seed, defect_args);
+            let (report, found) = scan::build_keeping_captures(&sim, &id, dir, resume, &opts, out)?;
+            for line in found.lines() {
+                eprintln!("scan: {line}");
+            }
+            return Ok(report);
+        }
+        if resume {
+            bail!("--resume needs --keep-captures DIR with the virtual rig");
+        }
+        build_from(&sim, &opts, None, out)
     } else if let Some(dir) = rig.strip_prefix("folder:") {
         if !defects.is_empty() {
             bail!("--defect only applies to the virtual rig (--rig sim)");
+        }
+        if resume {
+            bail!("--resume applies to --rig command and to --rig sim with --keep-captures");
         }
         let folder = FolderRig::open(Path::new(dir), Some(profile))
             .with_context(|| format!("cannot read capture folder {dir}"))?;
         build_from(&folder, &opts, keep_captures, out)
     } else if rig == "command" {
-        bail!(
-            "--rig command needs a [rig.command] profile section, which this build does not support yet"
-        );
+        if !defects.is_empty() {
+            bail!("--defect only applies to the virtual rig (--rig sim)");
+        }
+        Ok(abtf_inspect::rig::scan::run_command_scan_cli(
+            profile,
+            part,
+            keep_captures,
+            resume,
+            &opts,
+            out,
+        )?)
     } else {
         bail!("unknown --rig {rig:?}: expected sim, folder:DIR or command");
     }
@@ -536,7 +579,7 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     for seed in 1..=good_count {
         let part = format!("GOOD-{seed}");
         let path = dir.join(format!("{part}.abtf"));
-        let r = scan(&profile, &part, "sim", seed, &[], None, None, &path)?;
+        let r = scan(&profile, &part, "sim", seed, &[], None, None, &path, false)?;
         print_build(&r);
         good.push(path);
     }
@@ -579,6 +622,7 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
             None,
             truth.as_deref(),
             &path,
+            false,
         )?;
         print_build(&r);
         let compare_dir = dir.join(format!("compare-{part}"));

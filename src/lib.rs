@@ -8,7 +8,9 @@
 //! validated description of rig, acquisition and inspection.
 
 pub mod abtf;
+pub mod bench;
 pub mod build;
+pub mod calibrate;
 pub mod eval;
 mod fsutil;
 pub mod golden;

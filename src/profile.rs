@@ -303,6 +303,8 @@ pub struct RigProfile {
     pub camera_px: [u32; 2],
     pub mm_per_px: f64,
     pub roi: Roi,
+    /// `[rig.command]`: how to drive a hardware rig (`scan --rig command`).
+    pub command: Option<crate::rig::command::CommandSettings>,
 }
 
 /// Acquisition settings.
@@ -613,6 +615,34 @@ struct RawRig {
     // Tables last: TOML writes plain values before sub-tables.
     led_theta_deg: AngleSpec,
     rotary_deg: AngleSpec,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    command: Option<RawCommand>,
+}
+
+/// `[rig.command]` as written (validated by
+/// `rig::command::CommandSettings::from_raw`).
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCommand {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    timeout_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    retries: Option<i64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    retry_delay_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    image_format: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    transfer: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    setup: Option<Vec<String>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    select_led: Option<Vec<String>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rotate: Option<Vec<String>>,
+    capture: Vec<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    teardown: Option<Vec<String>>,
 }
 
 #[derive(Debug, Default, Serialize, Deserialize)]
@@ -927,6 +957,18 @@ impl Check<'_> {
             })?,
         };
 
+        let command = match &raw.command {
+            Some(c) => Some(self.command(c, led_theta_deg.len(), rotary_deg.len())?),
+            None if kind == RigKind::Command => {
+                return Err(self.invalid(
+                    "rig.command",
+                    "(missing)",
+                    "rig.kind = \"command\" needs a [rig.command] section",
+                ));
+            }
+            None => None,
+        };
+
         Ok(RigProfile {
             kind,
             led_theta_deg,
@@ -937,7 +979,31 @@ impl Check<'_> {
             camera_px,
             mm_per_px,
             roi,
+            command,
         })
+    }
+
+    /// `[rig.command]`; errors name `rig.command.<key>`.
+    fn command(
+        &self,
+        raw: &RawCommand,
+        led_count: usize,
+        rotary_count: usize,
+    ) -> Result<crate::rig::command::CommandSettings, ProfileError> {
+        let r = crate::rig::command::RawCommandSettings {
+            setup: raw.setup.clone(),
+            select_led: raw.select_led.clone(),
+            rotate: raw.rotate.clone(),
+            capture: raw.capture.clone(),
+            teardown: raw.teardown.clone(),
+            timeout_s: raw.timeout_s,
+            retries: raw.retries,
+            retry_delay_s: raw.retry_delay_s,
+            image_format: raw.image_format.clone(),
+            transfer: raw.transfer.clone(),
+        };
+        crate::rig::command::CommandSettings::from_raw(&r, led_count, rotary_count)
+            .map_err(|e| self.invalid(format!("rig.command.{}", e.key), e.value, e.why))
     }
 
     fn acquisition(&self, raw: &RawAcquisition) -> Result<Acquisition, ProfileError> {
@@ -1284,6 +1350,21 @@ impl Profile {
                 roi_px: Some(r.roi.to_array().map(i64::from).to_vec()),
                 led_theta_deg: AngleSpec::compact(&r.led_theta_deg),
                 rotary_deg: AngleSpec::compact(&r.rotary_deg),
+                command: r.command.as_ref().map(|c| {
+                    let c = c.to_raw();
+                    RawCommand {
+                        timeout_s: c.timeout_s,
+                        retries: c.retries,
+                        retry_delay_s: c.retry_delay_s,
+                        image_format: c.image_format,
+                        transfer: c.transfer,
+                        setup: c.setup,
+                        select_led: c.select_led,
+                        rotate: c.rotate,
+                        capture: c.capture,
+                        teardown: c.teardown,
+                    }
+                }),
             },
             acquisition: RawAcquisition {
                 sample_type: Some(a.sample_type.name().to_string()),

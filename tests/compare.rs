@@ -270,6 +270,81 @@ fn each_kind_of_damage_fails_with_a_defect_on_the_truth() {
     }
 }
 
+/// The fused one-channel pass (bands, vector kernels) gives what the
+/// plane-at-a-time reference pass gives: the same anomaly map bit for bit,
+/// the same defects and per-situation counts, gains and maxima; the mean
+/// |z| of a situation is summed in another order (relative 1e-12). With
+/// and without azimuth compensation (blends of two planes and the
+/// envelope), and with a NaN in the sample.
+#[test]
+fn the_fused_pass_equals_the_reference_pass() {
+    use abtf_inspect::inspect::planes::AzimuthCompensation;
+    let f = fixture();
+    let (sample, _) = scan_with(
+        f.dir.path(),
+        &f.profile,
+        &unique("fused"),
+        41,
+        &[
+            "scratch:x=60,y=50,length=40,angle=30,width=1.5",
+            "stain:x=90,y=90,radius=8",
+        ],
+        SampleType::F32,
+    );
+    // A NaN and an infinity in the sample.
+    poke_f32(&sample, &[(5, 777), (6, 4000)], f32::NAN);
+    poke_f32(&sample, &[(9, 5000)], f32::INFINITY);
+    for azimuth in [
+        AzimuthCompensation::OutsideGolden,
+        AzimuthCompensation::Registered,
+        AzimuthCompensation::Fixed(7.0),
+    ] {
+        let mut results = Vec::new();
+        for reference in [false, true] {
+            let mut opts = CompareOptions::from_profile(&f.profile);
+            opts.azimuth = azimuth;
+            opts.reference_pass = reference;
+            let out = f.dir.path().join(unique("fused"));
+            results.push(compare(&f.golden, &sample, &f.profile, &out, &opts).unwrap());
+        }
+        let (a, b) = (&results[0], &results[1]);
+        let what = format!("{azimuth:?}");
+        assert!(
+            a.azimuth.compensated_situations > 0 || azimuth == AzimuthCompensation::OutsideGolden,
+            "{what}: nothing compensated"
+        );
+        let bits = |r: &CompareResult| r.anomaly.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert!(bits(a) == bits(b), "{what}: anomaly maps differ");
+        assert_eq!(a.defects.len(), b.defects.len(), "{what}: defects");
+        for (x, y) in a.defects.iter().zip(&b.defects) {
+            assert_eq!(
+                (x.x, x.y, x.width, x.height, x.area_px, x.class),
+                (y.x, y.y, y.width, y.height, y.area_px, y.class),
+                "{what}: defect {}",
+                x.id
+            );
+            assert_eq!(x.peak_score.to_bits(), y.peak_score.to_bits(), "{what}");
+        }
+        for (i, (x, y)) in a.situations.iter().zip(&b.situations).enumerate() {
+            let (x, y) = (&x.score, &y.score);
+            assert_eq!(x.gain.to_bits(), y.gain.to_bits(), "{what}: situation {i} gain");
+            assert_eq!(
+                (x.scored_px, x.outside_px, x.non_finite_px, x.saturated_px, x.dark_px),
+                (y.scored_px, y.outside_px, y.non_finite_px, y.saturated_px, y.dark_px),
+                "{what}: situation {i} counts"
+            );
+            assert_eq!(x.max_score.to_bits(), y.max_score.to_bits(), "{what}: situation {i}");
+            assert!(
+                (x.sum_score - y.sum_score).abs() <= 1e-12 * y.sum_score.abs(),
+                "{what}: situation {i} sum {} vs {}",
+                x.sum_score,
+                y.sum_score
+            );
+        }
+        assert_eq!(a.unreliable, b.unreliable, "{what}: unreliable counts");
+    }
+}
+
 #[test]
 fn a_good_part_passes_with_no_defects() {
     let (sample, _) = scan("good", 31, &[]);
@@ -385,8 +460,19 @@ fn the_stored_spread_gives_the_same_results_as_computing_it() {
         assert_eq!(x.response, y.response, "defect {} angular response", x.id);
         assert_eq!(x.class, y.class, "defect {} class", x.id);
     }
+    // The model without the spread is scored by the plane-at-a-time pass,
+    // which sums |z| of a situation in another order than the fused one.
     for (i, (x, y)) in a.situations.iter().zip(&b.situations).enumerate() {
-        assert_eq!(x.score, y.score, "situation {i}");
+        let (x, y) = (&x.score, &y.score);
+        assert!(
+            (x.sum_score - y.sum_score).abs() <= 1e-12 * y.sum_score.abs(),
+            "situation {i}: sum {} vs {}",
+            x.sum_score,
+            y.sum_score
+        );
+        let mut x = x.clone();
+        x.sum_score = y.sum_score;
+        assert_eq!(&x, y, "situation {i}");
     }
 }
 
@@ -1305,35 +1391,49 @@ fn matrix_text(m: &[Vec<usize>]) -> String {
 fn speed_default_profile() {
     use rayon::prelude::*;
     let profile = Profile::builtin("default").unwrap();
-    let dir = tempfile::tempdir().unwrap();
+    // SPEED_DIR=path keeps the scans and the golden model there and reuses
+    // them (for profiling); SPEED_ROUNDS=n rounds (default 5).
+    let kept = std::env::var_os("SPEED_DIR").map(PathBuf::from);
+    let temp = tempfile::tempdir().unwrap();
+    let dir_path = kept.clone().unwrap_or_else(|| temp.path().to_path_buf());
+    std::fs::create_dir_all(&dir_path).unwrap();
+    let rounds: usize = std::env::var("SPEED_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
     let t = std::time::Instant::now();
-    let parts: Vec<PathBuf> = (0..3)
-        .map(|k| {
-            scan_with(
-                dir.path(),
-                &profile,
-                &format!("good-{k}"),
-                100 + k,
-                &[],
-                SampleType::F16,
-            )
-            .0
-        })
-        .collect();
-    let (sample, _) = scan_with(
-        dir.path(),
-        &profile,
-        "sample",
-        200,
-        &["scratch:x=120,y=100,length=60,angle=30,width=1.5"],
-        SampleType::F16,
-    );
-    let golden = dir.path().join("golden");
+    let golden = dir_path.join("golden");
+    let sample = dir_path.join("sample.abtf");
     let mut opts = CompareOptions::from_profile(&profile);
     set_azimuth_from_env(&mut opts, "SPEED_AZIMUTH");
-    let mut go = GoldenOptions::from_profile(&profile);
-    go.register = opts.register.clone();
-    build_golden(&parts, &golden, &go).unwrap();
+    if !(kept.is_some() && golden.join("golden.json").exists() && sample.exists()) {
+        let parts: Vec<PathBuf> = (0..3)
+            .map(|k| {
+                scan_with(
+                    &dir_path,
+                    &profile,
+                    &format!("good-{k}"),
+                    100 + k,
+                    &[],
+                    SampleType::F16,
+                )
+                .0
+            })
+            .collect();
+        scan_with(
+            &dir_path,
+            &profile,
+            "sample",
+            200,
+            &["scratch:x=120,y=100,length=60,angle=30,width=1.5"],
+            SampleType::F16,
+        );
+        let mut go = GoldenOptions::from_profile(&profile);
+        go.register = opts.register.clone();
+        let _ = std::fs::remove_dir_all(&golden);
+        build_golden(&parts, &golden, &go).unwrap();
+    }
+    let dir = &dir_path;
     eprintln!(
         "setup {:.1} s, {} threads",
         t.elapsed().as_secs_f64(),
@@ -1349,7 +1449,7 @@ fn speed_default_profile() {
     if std::env::var_os("SPEED_GOOD").is_some() {
         for k in 0..2 {
             let (good, _) = scan_with(
-                dir.path(),
+                dir.as_path(),
                 &profile,
                 &format!("ok-{k}"),
                 300 + k,
@@ -1360,7 +1460,7 @@ fn speed_default_profile() {
                 &golden,
                 &good,
                 &profile,
-                &dir.path().join(format!("ok-{k}")),
+                &dir.as_path().join(format!("ok-{k}")),
                 &opts,
             )
             .unwrap();
@@ -1415,20 +1515,25 @@ fn speed_default_profile() {
     let mut best_plain_m2 = f64::INFINITY;
     let mut best_compare = f64::INFINITY;
     let mut all = Vec::new();
-    for round in 0..5 {
+    let mut cpu = Vec::new();
+    for round in 0..rounds {
+        let c0 = process_cpu_s();
         let (tp, c) = plain();
+        let cp = process_cpu_s() - c0;
         let (tm, _) = plain_m2();
         best_plain_m2 = best_plain_m2.min(tm);
+        let c0 = process_cpu_s();
         let t = std::time::Instant::now();
         let r = compare(
             &golden,
             &sample,
             &profile,
-            &dir.path().join(format!("out-{round}")),
+            &dir.as_path().join(format!("out-{round}")),
             &opts,
         )
         .unwrap();
         let tc = t.elapsed().as_secs_f64();
+        cpu.push((cp, process_cpu_s() - c0));
         eprintln!(
             "round {round}: plain pass {tp:.3} s (checksum {c:.1}), compare {tc:.3} s = {:.2}x; {:?}; {} defects, verdict {:?}",
             tc / tp,
@@ -1461,6 +1566,29 @@ fn speed_default_profile() {
         med(2) / med(0),
         med(2) / med(1)
     );
+    // CPU seconds of both threads: what the work costs, whatever else runs
+    // on the machine.
+    let mut cp: Vec<f64> = cpu.iter().map(|c| c.0).collect();
+    let mut cc: Vec<f64> = cpu.iter().map(|c| c.1).collect();
+    cp.sort_by(f64::total_cmp);
+    cc.sort_by(f64::total_cmp);
+    let (mp, mc) = (cp[cp.len() / 2], cc[cc.len() / 2]);
+    eprintln!(
+        "median CPU: plain pass {mp:.3} s, compare {mc:.3} s, ratio {:.2}",
+        mc / mp
+    );
+}
+
+/// CPU seconds of this process, all threads (user + system).
+fn process_cpu_s() -> f64 {
+    let mut u = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage writes the rusage it is given.
+    let u = unsafe {
+        libc::getrusage(libc::RUSAGE_SELF, u.as_mut_ptr());
+        u.assume_init()
+    };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
 }
 
 /// The skip table (issue 3 item 9): run time against detection error for

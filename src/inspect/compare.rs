@@ -35,10 +35,12 @@
 
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
-    PixelAccum, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel, pixel_z,
+    PixelAccum, PointTaps, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel,
+    pixel_z,
     score_plane,
 };
-use super::normalize::estimate_gain;
+use super::fused::{MonoPass, first_pass_mono, golden_plane, stored_f32};
+use super::normalize::{estimate_gain, estimate_gain_frame};
 use super::output::{self, SummaryContext};
 use super::planes::{
     AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, PlaneCache, PlaneView, Recipe,
@@ -123,6 +125,10 @@ pub struct CompareOptions {
     /// Set it to stop early; the call then fails with
     /// [`CompareError::Cancelled`] and writes nothing.
     pub cancel: Option<Arc<AtomicBool>>,
+    /// Score with the plane-at-a-time reference pass even where the fused
+    /// one applies (one channel, `score_rank` 2): for tests that check the
+    /// two agree, and for measurements.
+    pub reference_pass: bool,
 }
 
 impl CompareOptions {
@@ -372,7 +378,33 @@ pub fn compare(
         .len()
         .div_ceil(threads * CHUNKS_PER_THREAD)
         .max(MIN_CHUNK);
-    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = first_order
+    let ctx = SparseContext {
+        golden: &golden,
+        reader: &reader,
+        spread: &spread_model,
+        wmap: &wmap,
+        blend: &blend,
+        envelope,
+        lim: &lim,
+        low,
+        bad_per_plane: &bad_per_plane,
+    };
+    let fused_pass = ch == 1 && rank == 2 && !opts.reference_pass && golden.has_stored_spread();
+    let parts: Vec<(PixelAccum, Vec<(usize, SituationScore)>)> = if fused_pass {
+        // The common case, fused and vectorized (the same values).
+        let pass = MonoPass {
+            reader: &reader,
+            golden: &golden,
+            wmap: &wmap,
+            blend: &blend,
+            envelope,
+            lim: &lim,
+            low,
+            bad_per_plane: &bad_per_plane,
+        };
+        vec![first_pass_mono(&pass, &first_order, &cancelled)?]
+    } else {
+        first_order
         .par_chunks(chunk)
         .map(|situations| {
             let mut acc = PixelAccum::new(pixels, rank);
@@ -428,10 +460,11 @@ pub fn compare(
                 // envelope: the uncompensated one is biased by the very
                 // azimuth shift being compensated (with it the synthetic
                 // turned sheen of tests/compare.rs failed, peak score 9.3).
-                let g = estimate_gain(
+                let g = estimate_gain_frame(
                     &warped,
                     &mean,
                     &valid,
+                    width as usize,
                     ch,
                     lim.dark,
                     lim.saturated,
@@ -470,7 +503,8 @@ pub fn compare(
             }
             Ok((acc, stats))
         })
-        .collect::<Result<_, CompareError>>()?;
+        .collect::<Result<_, CompareError>>()?
+    };
     let mut stats: Vec<SituationScore> = pass
         .iter()
         .map(|&p| SituationScore {
@@ -505,17 +539,6 @@ pub fn compare(
             2
         };
         let suspicious = suspicious_pixels(&acc, width, height, inside, coarse_threshold, min_hot);
-        let ctx = SparseContext {
-            golden: &golden,
-            reader: &reader,
-            spread: &spread_model,
-            wmap: &wmap,
-            blend: &blend,
-            envelope,
-            lim: &lim,
-            low,
-            bad_per_plane: &bad_per_plane,
-        };
         let (fine_acc, fine_stats) =
             score_sparse(&ctx, &plan.tiles, &suspicious.pixels, rank, &cancelled)?;
         acc.merge(&fine_acc);
@@ -1166,9 +1189,6 @@ fn collect_warnings(
     }
 }
 
-/// A defect pixel: index, x, y and offset from the centroid (y up).
-type DefectPixel = (usize, usize, usize, [f64; 2]);
-
 /// Degrees by which a sample's rotation may lie outside the rotations of
 /// the golden parts before a warning (and, by default, azimuth
 /// compensation).
@@ -1309,8 +1329,9 @@ fn angular_responses(
     let h = golden.header();
     let (w, ch) = (h.width as usize, h.channels as usize);
     let pw = PointWarp::new(gfs, h.width, h.height, method);
-    // Pixel coordinates and offsets from the centroid (y up) per defect.
-    let geo: Vec<Vec<DefectPixel>> = regions
+    // Per defect pixel: index, offset from the centroid (y up) and its taps
+    // in the sample (None: outside), computed once for every situation.
+    let geo: Vec<Vec<(usize, [f64; 2], Option<PointTaps>)>> = regions
         .iter()
         .map(|r| {
             r.pixels
@@ -1319,96 +1340,146 @@ fn angular_responses(
                     let p = p as usize;
                     let (x, y) = (p % w, p / w);
                     let d = [x as f64 - r.centroid[0], r.centroid[1] - y as f64];
-                    (p, x, y, d)
+                    (p, d, pw.taps(x, y))
                 })
                 .collect()
         })
         .collect();
+    // The sample pixels the taps read, each once: per situation only
+    // these values are read from the stored bytes, and the taps point into
+    // them.
+    let mut uniq: Vec<u32> = geo
+        .iter()
+        .flatten()
+        .filter_map(|g| g.2)
+        .flat_map(|t| match t {
+            PointTaps::Nearest(i) => vec![i],
+            PointTaps::Bilinear { a, b, c, d, .. } => vec![a, b, c, d],
+        })
+        .collect();
+    uniq.sort_unstable();
+    uniq.dedup();
+    let slot = |i: u32| uniq.binary_search(&i).unwrap_or(0) as u32;
+    let geo: Vec<Vec<(usize, [f64; 2], Option<PointTaps>)>> = geo
+        .into_iter()
+        .map(|px| {
+            px.into_iter()
+                .map(|(p, d, t)| {
+                    let t = t.map(|t| match t {
+                        PointTaps::Nearest(i) => PointTaps::Nearest(slot(i)),
+                        PointTaps::Bilinear { a, b, c, d, tx, ty } => PointTaps::Bilinear {
+                            a: slot(a),
+                            b: slot(b),
+                            c: slot(c),
+                            d: slot(d),
+                            tx,
+                            ty,
+                        },
+                    });
+                    (p, d, t)
+                })
+                .collect()
+        })
+        .collect();
+    let len = uniq.len() * ch;
     let per_situation: Vec<Vec<RespAcc>> = (0..table.len())
         .into_par_iter()
-        .map(|i| {
-            let mut accs = vec![RespAcc::default(); regions.len()];
-            if stats
-                .get(i)
-                .is_none_or(|s| s.rejected || s.pass == ScorePass::Skipped)
-            {
-                return Ok(accs);
-            }
-            let inv_gain = (1.0 / stats[i].gain) as f32;
-            let gain = stats[i].gain as f32;
-            // The same values as the scoring pass: the blend of sample
-            // planes and, for the envelope, the plane itself.
-            let recipe = blend.recipe(i);
-            let views = recipe
-                .planes()
-                .iter()
-                .map(|&j| PlaneView::open(reader, j))
-                .collect::<Result<Vec<_>, _>>()?;
-            let pv = (envelope && !recipe.is_single(i))
-                .then(|| PlaneView::open(reader, i))
-                .transpose()?;
-            let mv = PlaneView::open(golden.mean_reader(), i)?;
-            // The stored spread, or M2 and its summed-area tables (the
-            // pooled spread needs whole windows, and one pass over the plane
-            // is cheaper than summing a window per defect pixel).
-            let sdv = golden
-                .spread_reader()
-                .map(|r| PlaneView::open(r, i))
-                .transpose()?;
-            let m2v = match sdv {
-                Some(_) => None,
-                None => Some(PlaneView::open(golden.m2_reader(), i)?),
-            };
-            let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
-            if let Some(m2v) = &m2v {
-                for (k, t) in tables.iter_mut().enumerate() {
-                    spread.m2_table(k, |j| m2v.get(j), t);
+        .map_init(
+            || (Vec::<Vec<f32>>::new(), Vec::new(), Vec::new()),
+            |(bufs, mean_buf, spread_buf), i| {
+                let mut accs = vec![RespAcc::default(); regions.len()];
+                if stats
+                    .get(i)
+                    .is_none_or(|s| s.rejected || s.pass == ScorePass::Skipped)
+                    || len == 0
+                {
+                    return Ok(accs);
                 }
-            }
-            let (mut s, mut m, mut sd) = ([0f32; 4], [0f32; 4], [0f32; 4]);
-            for (acc, pixels) in accs.iter_mut().zip(&geo) {
-                'pixel: for &(p, x, y, d) in pixels {
-                    for k in 0..ch {
-                        // Each plane warped, then blended (the first pass's
-                        // order of operations, bit for bit).
-                        if pw.source(x, y).is_none() {
+                let inv_gain = (1.0 / stats[i].gain) as f32;
+                let gain = stats[i].gain as f32;
+                // The same values as the scoring pass: the blend of sample
+                // planes and, for the envelope, the plane itself.
+                let recipe = blend.recipe(i);
+                let with_plain = envelope && !recipe.is_single(i);
+                let planes: Vec<usize> = recipe
+                    .planes()
+                    .iter()
+                    .copied()
+                    .chain(with_plain.then_some(i))
+                    .collect();
+                bufs.resize_with(planes.len(), Vec::new);
+                for (buf, &j) in bufs.iter_mut().zip(&planes) {
+                    buf.resize(len, 0.0);
+                    let view = PlaneView::open(reader, j)?;
+                    for (v, &u) in buf.chunks_exact_mut(ch).zip(&uniq) {
+                        for (k, x) in v.iter_mut().enumerate() {
+                            *x = view.get(u as usize * ch + k);
+                        }
+                    }
+                }
+                let mean = golden_plane(golden.mean_reader(), i, mean_buf)?;
+                // The stored spread, or M2 and its summed-area tables (the
+                // pooled spread needs whole windows, and one pass over the
+                // plane is cheaper than summing a window per defect pixel).
+                let sd_plane = match golden.spread_reader() {
+                    Some(r) => Some(golden_plane(r, i, spread_buf)?),
+                    None => None,
+                };
+                let m2v = match sd_plane {
+                    Some(_) => None,
+                    None => Some(PlaneView::open(golden.m2_reader(), i)?),
+                };
+                let mut tables: Vec<Vec<f64>> = vec![Vec::new(); ch];
+                if let Some(m2v) = &m2v {
+                    for (k, t) in tables.iter_mut().enumerate() {
+                        spread.m2_table(k, |j| m2v.get(j), t);
+                    }
+                }
+                let np = recipe.planes().len();
+                let (mut s, mut m, mut sd) = ([0f32; 4], [0f32; 4], [0f32; 4]);
+                for (acc, pixels) in accs.iter_mut().zip(&geo) {
+                    'pixel: for &(p, d, taps) in pixels {
+                        let Some(taps) = taps else {
                             continue 'pixel;
+                        };
+                        for k in 0..ch {
+                            // Each plane warped, then blended (the first
+                            // pass's order of operations, bit for bit).
+                            let at = |q: usize| {
+                                let b = &bufs[q];
+                                taps.value(|j| b[j * ch + k])
+                            };
+                            let v = recipe.value(at);
+                            m[k] = stored_f32(mean[p * ch + k]);
+                            s[k] = if with_plain {
+                                envelope_value(at(np), v, m[k] * gain)
+                            } else {
+                                v
+                            };
+                            sd[k] = match (sd_plane, &m2v) {
+                                (Some(v), _) => stored_f32(v[p * ch + k]),
+                                (None, Some(m2v)) => {
+                                    spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
+                                }
+                                (None, None) => continue 'pixel,
+                            };
                         }
-                        let v = recipe.value(|q| {
-                            pw.sample(x, y, k, ch, |j| views[q].get(j))
-                                .unwrap_or(f32::NAN)
-                        });
-                        m[k] = mv.get(p * ch + k);
-                        s[k] = match &pv {
-                            None => v,
-                            Some(pv) => match pw.sample(x, y, k, ch, |j| pv.get(j)) {
-                                Some(plain) => envelope_value(plain, v, m[k] * gain),
-                                None => continue 'pixel,
-                            },
-                        };
-                        sd[k] = match (&sdv, &m2v) {
-                            (Some(v), _) => v.get(p * ch + k),
-                            (None, Some(m2v)) => {
-                                spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
+                        if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {
+                            let zf = f64::from(z);
+                            acc.sum_z += zf;
+                            acc.sum_abs += zf.abs();
+                            acc.sum_zd[0] += zf * d[0];
+                            acc.sum_zd[1] += zf * d[1];
+                            acc.n += 1;
+                            if z.abs() > low {
+                                acc.over_low += 1;
                             }
-                            (None, None) => continue 'pixel,
-                        };
-                    }
-                    if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {
-                        let zf = f64::from(z);
-                        acc.sum_z += zf;
-                        acc.sum_abs += zf.abs();
-                        acc.sum_zd[0] += zf * d[0];
-                        acc.sum_zd[1] += zf * d[1];
-                        acc.n += 1;
-                        if z.abs() > low {
-                            acc.over_low += 1;
                         }
                     }
                 }
-            }
-            Ok(accs)
-        })
+                Ok(accs)
+            },
+        )
         .collect::<Result<_, CompareError>>()?;
     Ok(regions
         .iter()

@@ -203,6 +203,16 @@ pub struct Segmentation {
     pub dropped: usize,
 }
 
+/// 8-connected labels of the non-zero pixels of `mask` (0 = background).
+/// imageproc 0.25's `connected_components` panics on a 1×1 image whose
+/// pixel is set (union-find index assertion), so that case is labelled here.
+fn label_regions(mask: &GrayImage) -> image::ImageBuffer<Luma<u32>, Vec<u32>> {
+    if mask.width() == 1 && mask.height() == 1 {
+        return image::ImageBuffer::from_pixel(1, 1, Luma([u32::from(mask.as_raw()[0] != 0)]));
+    }
+    connected_components(mask, Connectivity::Eight, Luma([0u8]))
+}
+
 /// Hysteresis, closing, components and the area filter (module docs).
 /// `score` is row-major `width × height`; regions smaller than
 /// `min_area_px` pixels are dropped (and cleared from the mask).
@@ -223,7 +233,7 @@ pub fn segment(
             0
         }])
     });
-    let labels = connected_components(&over_low, Connectivity::Eight, Luma([0u8]));
+    let labels = label_regions(&over_low);
     let n_labels = labels.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
     let mut seeded = vec![false; n_labels + 1];
     for (l, &s) in labels.pixels().zip(score) {
@@ -243,7 +253,7 @@ pub fn segment(
         let r = u8::try_from(closing_radius).unwrap_or(u8::MAX);
         mask = imageproc::morphology::close(&mask, Norm::LInf, r);
     }
-    let labels = connected_components(&mask, Connectivity::Eight, Luma([0u8]));
+    let labels = label_regions(&mask);
     let n_labels = labels.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); n_labels + 1];
     for (i, l) in labels.pixels().enumerate() {

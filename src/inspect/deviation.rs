@@ -356,6 +356,26 @@ impl PixelAccum {
         self.scored.len()
     }
 
+    /// The aggregate of rank 2 from its structure-of-arrays form (the fused
+    /// pass, [`super::fused`]).
+    pub fn from_rank2(a: super::fused::Rank2Accum) -> Self {
+        let top = a
+            .top0
+            .iter()
+            .zip(&a.top1)
+            .flat_map(|(&t0, &t1)| [t0, t1])
+            .collect();
+        Self {
+            rank: 2,
+            top,
+            signed_max: a.signed_max,
+            arg_max: a.arg_max,
+            sum_abs: a.sum_abs,
+            scored: a.scored,
+            over_low: a.over_low,
+        }
+    }
+
     /// Add the scored value `z` of pixel `p` in `situation`.
     #[inline]
     pub fn push(&mut self, p: usize, z: f32, situation: u32, low: f32) {
@@ -711,20 +731,74 @@ impl PointWarp {
         ch: usize,
         get: impl Fn(usize) -> f32,
     ) -> Option<f32> {
+        Some(self.taps(x, y)?.value(|i| get(i * ch + k)))
+    }
+
+    /// Where [`Self::sample`] reads for golden pixel (x, y): pixel indices
+    /// of the sample and weights; `None` outside.
+    #[inline]
+    pub fn taps(&self, x: usize, y: usize) -> Option<PointTaps> {
         let (sx, sy) = self.source(x, y)?;
-        let at = |xx: usize, yy: usize| get((yy * self.w + xx) * ch + k);
+        let at = |xx: usize, yy: usize| (yy * self.w + xx) as u32;
         if self.method == Resample::Nearest {
             let ix = ((sx + 0.5) as usize).min(self.w - 1);
             let iy = ((sy + 0.5) as usize).min(self.h - 1);
-            return Some(at(ix, iy));
+            return Some(PointTaps::Nearest(at(ix, iy)));
         }
         let (ix, iy) = (sx as usize, sy as usize);
         let (tx, ty) = ((sx - ix as f64) as f32, (sy - iy as f64) as f32);
         let (x1, y1) = ((ix + 1).min(self.w - 1), (iy + 1).min(self.h - 1));
-        let (a, b, c, d) = (at(ix, iy), at(x1, iy), at(ix, y1), at(x1, y1));
-        let top = a + tx * (b - a);
-        let bottom = c + tx * (d - c);
-        Some(top + ty * (bottom - top))
+        Some(PointTaps::Bilinear {
+            a: at(ix, iy),
+            b: at(x1, iy),
+            c: at(ix, y1),
+            d: at(x1, y1),
+            tx,
+            ty,
+        })
+    }
+}
+
+/// The sample pixels and weights of one golden pixel ([`PointWarp::taps`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PointTaps {
+    Nearest(u32),
+    Bilinear {
+        a: u32,
+        b: u32,
+        c: u32,
+        d: u32,
+        tx: f32,
+        ty: f32,
+    },
+}
+
+impl PointTaps {
+    /// The value from `get(sample pixel index)`: the warp's arithmetic.
+    #[inline]
+    pub fn value(&self, get: impl Fn(usize) -> f32) -> f32 {
+        match *self {
+            Self::Nearest(i) => get(i as usize),
+            Self::Bilinear { a, b, c, d, tx, ty } => {
+                let (a, b, c, d) = (
+                    get(a as usize),
+                    get(b as usize),
+                    get(c as usize),
+                    get(d as usize),
+                );
+                let top = a + tx * (b - a);
+                let bottom = c + tx * (d - c);
+                top + ty * (bottom - top)
+            }
+        }
+    }
+
+    /// The smallest and largest sample pixel index it reads.
+    pub fn span(&self) -> (u32, u32) {
+        match *self {
+            Self::Nearest(i) => (i, i),
+            Self::Bilinear { a, d, .. } => (a, d),
+        }
     }
 }
 

@@ -16,6 +16,7 @@ pub use register::{
 pub mod compare;
 pub mod defects;
 pub mod deviation;
+pub mod fused;
 pub mod normalize;
 pub mod output;
 pub mod planes;

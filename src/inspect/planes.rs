@@ -81,6 +81,22 @@ impl<'a> PlaneView<'a> {
         }
     }
 
+    /// Decode samples `start .. start + out.len()` into `out` (NaN for a
+    /// stored NaN or infinity, as [`Self::get`]); returns the number of
+    /// non-finite stored values among them.
+    ///
+    /// # Panics
+    /// If the range lies outside the plane (a programming error: callers
+    /// take ranges from the plane's own size).
+    pub fn decode_range_into(&self, start: usize, out: &mut [f32]) -> u64 {
+        let size = self.sample_type.size_bytes();
+        let view = PlaneView {
+            bytes: &self.bytes[start * size..(start + out.len()) * size],
+            ..*self
+        };
+        view.decode_into(out)
+    }
+
     /// Decode the whole plane into `out` (its length must be the plane's
     /// sample count); returns the number of non-finite stored values.
     pub fn decode_into(&self, out: &mut [f32]) -> u64 {
@@ -99,6 +115,13 @@ impl<'a> PlaneView<'a> {
                 0
             }
             SampleType::F16 => {
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("f16c")
+                {
+                    // SAFETY: the CPU has AVX2 and F16C (checked above).
+                    return unsafe { f16_decode_avx2(b, out) };
+                }
                 crate::abtf::f16_bytes_to_f32(b, out);
                 let mut bad = 0;
                 for o in out.iter_mut() {
@@ -118,6 +141,43 @@ impl<'a> PlaneView<'a> {
             }
         }
     }
+}
+
+/// Little-endian f16 samples to f32 in one pass, eight at a time with
+/// F16C: every f16 is an f32 exactly; a stored NaN or infinity becomes
+/// `f32::NAN` and is counted (the values and count of the portable path).
+///
+/// # Panics
+/// If `src` does not hold two bytes per value of `out`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,f16c")]
+fn f16_decode_avx2(src: &[u8], out: &mut [f32]) -> u64 {
+    use std::arch::x86_64::*;
+    assert_eq!(src.len(), out.len() * 2, "f16 decode: source length");
+    let n8 = out.len() / 8 * 8;
+    let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let nan = _mm256_set1_ps(f32::NAN);
+    let mut bad = 0u64;
+    let (sp, op) = (src.as_ptr(), out.as_mut_ptr());
+    let mut i = 0;
+    while i < n8 {
+        // SAFETY: values i..i + 8 lie inside both slices (16 bytes of src).
+        unsafe {
+            let h = _mm_loadu_si128(sp.add(2 * i).cast());
+            let v = _mm256_cvtph_ps(h);
+            let finite = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs_mask), inf);
+            bad += u64::from((!_mm256_movemask_ps(finite) & 0xff).count_ones());
+            _mm256_storeu_ps(op.add(i), _mm256_blendv_ps(nan, v, finite));
+        }
+        i += 8;
+    }
+    for (o, c) in out[n8..].iter_mut().zip(src[2 * n8..].chunks_exact(2)) {
+        let v = f16::from_le_bytes([c[0], c[1]]).to_f32();
+        bad += u64::from(!v.is_finite());
+        *o = finite_or_nan(v);
+    }
+    bad
 }
 
 #[inline]
@@ -149,6 +209,10 @@ pub fn registration_image_checked(reader: &AbtfReader) -> Result<(ImageF32, Vec<
             || (vec![0f64; pixels], vec![0u32; pixels], vec![0f32; spp]),
             |(mut acc, mut cnt, mut buf), (i, bad)| {
                 *bad = PlaneView::open(reader, i)?.decode_into(&mut buf);
+                if ch == 1 {
+                    accumulate_mono(&mut acc, &mut cnt, &buf);
+                    return Ok::<_, AbtfError>((acc, cnt, buf));
+                }
                 for ((a, c), px) in acc.iter_mut().zip(cnt.iter_mut()).zip(buf.chunks_exact(ch)) {
                     for &v in px {
                         if v.is_finite() {
@@ -188,6 +252,39 @@ pub fn registration_image_checked(reader: &AbtfReader) -> Result<(ImageF32, Vec<
         data,
     };
     Ok((image, bad_per_plane))
+}
+
+/// One plane of one channel into the registration image's sums: the
+/// finite values added in f64 and counted (branch-free, so that it
+/// vectorizes; AVX2 where the CPU has it).
+fn accumulate_mono(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above).
+        unsafe { accumulate_mono_avx2(acc, cnt, values) };
+        return;
+    }
+    accumulate_mono_body(acc, cnt, values);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_mono_avx2(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
+    accumulate_mono_body(acc, cnt, values);
+}
+
+#[inline(always)]
+fn accumulate_mono_body(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
+    let n = acc.len().min(cnt.len()).min(values.len());
+    let (acc, cnt, values) = (&mut acc[..n], &mut cnt[..n], &values[..n]);
+    for i in 0..n {
+        let v = values[i];
+        let f = v.is_finite();
+        // Adding +0 where the value is not finite leaves the sum as it is
+        // (sums of finite values; a NaN never enters).
+        acc[i] += f64::from(if f { v } else { 0.0 });
+        cnt[i] += u32::from(f);
+    }
 }
 
 /// How the lighting azimuth of a part that lies turned relative to the
@@ -599,9 +696,36 @@ impl PlaneCache {
         &mut self,
         recipe: &Recipe,
         out: &mut [f32],
-        mut decode: impl FnMut(usize, &mut [f32]) -> Result<(), E>,
+        decode: impl FnMut(usize, &mut [f32]) -> Result<(), E>,
     ) -> Result<(), E> {
         let need = recipe.planes();
+        self.hold(need, out.len(), decode)?;
+        let planes: Vec<&[f32]> = need
+            .iter()
+            .filter_map(|&j| self.slots.iter().find(|s| s.plane == j))
+            .map(|s| s.data.as_slice())
+            .collect();
+        recipe.apply(&planes, out);
+        Ok(())
+    }
+
+    /// Plane `plane` if held (after [`Self::hold`]).
+    pub fn get(&self, plane: usize) -> Option<&[f32]> {
+        self.slots
+            .iter()
+            .find(|s| s.plane == plane)
+            .map(|s| s.data.as_slice())
+    }
+
+    /// Make sure every plane of `need` (distinct) is held, `len` values
+    /// each; planes not held are decoded with `decode(plane, buffer)` into
+    /// the least recently used slot that `need` does not name.
+    pub fn hold<E>(
+        &mut self,
+        need: &[usize],
+        len: usize,
+        mut decode: impl FnMut(usize, &mut [f32]) -> Result<(), E>,
+    ) -> Result<(), E> {
         let cap = CACHE_PLANES.max(need.len());
         for &j in need {
             self.clock += 1;
@@ -631,7 +755,7 @@ impl PlaneCache {
                 }
             };
             let slot = &mut self.slots[n];
-            slot.data.resize(out.len(), 0.0);
+            slot.data.resize(len, 0.0);
             // Unusable until the decode succeeded.
             slot.plane = usize::MAX;
             decode(j, &mut slot.data)?;
@@ -639,12 +763,6 @@ impl PlaneCache {
             slot.used = self.clock;
             self.decoded += 1;
         }
-        let planes: Vec<&[f32]> = need
-            .iter()
-            .filter_map(|&j| self.slots.iter().find(|s| s.plane == j))
-            .map(|s| s.data.as_slice())
-            .collect();
-        recipe.apply(&planes, out);
         Ok(())
     }
 }
@@ -724,6 +842,34 @@ mod tests {
             let reference = crate::golden::registration_image(&r).unwrap();
             assert_eq!(img, reference, "{}", st.name());
         }
+    }
+
+    #[test]
+    fn the_vector_f16_decode_matches_the_portable_one() {
+        // Every f16 bit pattern (NaNs, infinities, subnormals, both zeros),
+        // with a tail that is not a multiple of eight.
+        let values: Vec<u16> = (0..=u16::MAX).chain(0..5).collect();
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view = PlaneView {
+            bytes: &bytes,
+            sample_type: SampleType::F16,
+            value_scale: 1.0,
+        };
+        let mut got = vec![0f32; values.len()];
+        let bad = view.decode_into(&mut got);
+        let mut want_bad = 0;
+        for (k, &h) in values.iter().enumerate() {
+            let v = f16::from_bits(h).to_f32();
+            let want = finite_or_nan(v);
+            want_bad += u64::from(!v.is_finite());
+            assert_eq!(got[k].to_bits(), want.to_bits(), "f16 bits {h:#06x}");
+            assert_eq!(view.get(k).to_bits(), want.to_bits(), "get {h:#06x}");
+        }
+        assert_eq!(bad, want_bad);
+        let mut part = vec![0f32; 1001];
+        let bad = view.decode_range_into(0x7c00 - 3, &mut part);
+        assert_eq!(part[3].to_bits(), f32::NAN.to_bits(), "+inf is not scored");
+        assert!(bad > 0);
     }
 
     /// Weights of `blend` for situation `i` as (plane, weight).

@@ -1046,47 +1046,8 @@ impl CaptureWriter {
                 self.dir.display()
             )));
         }
-        let ch = image.channels;
-        if ch != 1 && ch != 3 {
-            return Err(RigError::Other(format!(
-                "{}: cannot store {ch}-channel frames (1 or 3)",
-                self.dir.display()
-            )));
-        }
-        let in_range = image.data.iter().all(|v| (0.0..=1.0).contains(v));
-        let name = format!("frame_{index:04}.{}", if in_range { "png" } else { "tif" });
-        let path = self.dir.join(&name);
-        let (w, h) = (image.width, image.height);
-        write_atomic(&path, |file| {
-            if in_range {
-                let q: Vec<u16> = image
-                    .data
-                    .iter()
-                    .map(|&v| (f64::from(v) * 65535.0).round() as u16)
-                    .collect();
-                let enc = image::codecs::png::PngEncoder::new(file);
-                let res = if ch == 1 {
-                    image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, q)
-                        .map(|b| b.write_with_encoder(enc))
-                } else {
-                    image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(w, h, q)
-                        .map(|b| b.write_with_encoder(enc))
-                };
-                match res {
-                    Some(r) => r.map_err(std::io::Error::other),
-                    None => Err(std::io::Error::other("image buffer size mismatch")),
-                }
-            } else {
-                let mut enc =
-                    tiff::encoder::TiffEncoder::new(file).map_err(std::io::Error::other)?;
-                if ch == 1 {
-                    enc.write_image::<tiff::encoder::colortype::Gray32Float>(w, h, &image.data)
-                } else {
-                    enc.write_image::<tiff::encoder::colortype::RGB32Float>(w, h, &image.data)
-                }
-                .map_err(std::io::Error::other)
-            }
-        })?;
+        let name = frame_file_name(index, image)?;
+        write_frame_file(&self.dir.join(&name), image)?;
         lock(&self.names)[index] = Some(name.clone());
         Ok(name)
     }
@@ -1109,84 +1070,188 @@ impl CaptureWriter {
                 ),
             ));
         }
-        let names: Vec<&str> = names
+        let rows: Vec<(&str, &FrameInfo)> = names
             .iter()
+            .zip(frames)
             .enumerate()
-            .map(|(i, n)| {
+            .map(|(i, (n, f))| {
                 n.as_deref()
+                    .map(|n| (n, f))
                     .ok_or_else(|| invalid(&csv_path, format!("frame {i} was never written")))
             })
             .collect::<Result<_, _>>()?;
-        let rig = frames
-            .iter()
-            .all(|f| matches!(f.light, FrameLight::Rig { .. }));
-        let dome = frames
-            .iter()
-            .all(|f| matches!(f.light, FrameLight::Dome { .. }));
-        if !rig && !dome {
-            return Err(invalid(&csv_path, "frames mix rig and dome lights"));
-        }
-        let any_intensity = frames.iter().any(|f| f.intensity.is_some());
-        let grey_intensity = frames
-            .iter()
-            .all(|f| f.intensity.is_none_or(|i| i[0] == i[1] && i[1] == i[2]));
-        let any_exposure = frames.iter().any(|f| f.exposure_s.is_some());
+        let bytes = capture_table(&csv_path, &rows)?;
+        write_atomic(&csv_path, |file| file.write_all(&bytes))?;
+        let toml_path = self.dir.join(CAPTURE_TOML);
+        let text = capture_toml_text(&toml_path, geometry, Some(Transfer::Linear))?;
+        write_atomic(&toml_path, |file| file.write_all(text.as_bytes()))
+    }
+}
 
-        let mut header: Vec<&str> = vec!["file"];
-        header.extend(if rig {
-            &["theta_deg", "rotary_deg"][..]
-        } else {
-            &["light_x", "light_y", "light_z"][..]
-        });
-        if any_intensity {
-            header.extend(if grey_intensity {
-                &["intensity"][..]
+/// The file name [`CaptureWriter`] gives frame `index`: `frame_NNNN.png`
+/// (16-bit) when every value lies in [0, 1], else `frame_NNNN.tif` (float).
+pub(crate) fn frame_file_name(index: usize, image: &ImageF32) -> Result<String, RigError> {
+    let ch = image.channels;
+    if ch != 1 && ch != 3 {
+        return Err(RigError::Other(format!(
+            "cannot store {ch}-channel frames (1 or 3)"
+        )));
+    }
+    let in_range = image.data.iter().all(|v| (0.0..=1.0).contains(v));
+    Ok(format!(
+        "frame_{index:04}.{}",
+        if in_range { "png" } else { "tif" }
+    ))
+}
+
+/// Write a linear frame atomically: a 16-bit PNG (value × 65535, rounded)
+/// for a `.png` path, a 32-bit float TIFF otherwise.
+pub(crate) fn write_frame_file(path: &Path, image: &ImageF32) -> Result<(), RigError> {
+    let ch = image.channels;
+    if ch != 1 && ch != 3 {
+        return Err(invalid(
+            path,
+            format!("cannot store {ch}-channel frames (1 or 3)"),
+        ));
+    }
+    let png = path.extension().is_some_and(|e| e == "png");
+    if png && !image.data.iter().all(|v| (0.0..=1.0).contains(v)) {
+        return Err(invalid(path, "values outside [0, 1] need a float TIFF"));
+    }
+    let (w, h) = (image.width, image.height);
+    write_atomic(path, |file| {
+        if png {
+            let q: Vec<u16> = image
+                .data
+                .iter()
+                .map(|&v| (f64::from(v) * 65535.0).round() as u16)
+                .collect();
+            let enc = image::codecs::png::PngEncoder::new(file);
+            let res = if ch == 1 {
+                image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, q)
+                    .map(|b| b.write_with_encoder(enc))
             } else {
-                &["intensity_r", "intensity_g", "intensity_b"][..]
-            });
+                image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(w, h, q)
+                    .map(|b| b.write_with_encoder(enc))
+            };
+            match res {
+                Some(r) => r.map_err(std::io::Error::other),
+                None => Err(std::io::Error::other("image buffer size mismatch")),
+            }
+        } else {
+            let mut enc = tiff::encoder::TiffEncoder::new(file).map_err(std::io::Error::other)?;
+            if ch == 1 {
+                enc.write_image::<tiff::encoder::colortype::Gray32Float>(w, h, &image.data)
+            } else {
+                enc.write_image::<tiff::encoder::colortype::RGB32Float>(w, h, &image.data)
+            }
+            .map_err(std::io::Error::other)
+        }
+    })
+}
+
+/// `capture.csv` of `rows` (file name, frame) in the order given: rig or
+/// dome form, with `intensity` and `exposure_s` columns when any frame has
+/// them. `csv_path` is for messages.
+pub(crate) fn capture_table(
+    csv_path: &Path,
+    rows: &[(&str, &FrameInfo)],
+) -> Result<Vec<u8>, RigError> {
+    let frames = || rows.iter().map(|(_, f)| *f);
+    let rig = frames().all(|f| matches!(f.light, FrameLight::Rig { .. }));
+    let dome = frames().all(|f| matches!(f.light, FrameLight::Dome { .. }));
+    if !rig && !dome {
+        return Err(invalid(csv_path, "frames mix rig and dome lights"));
+    }
+    let any_intensity = frames().any(|f| f.intensity.is_some());
+    let grey_intensity = frames().all(|f| f.intensity.is_none_or(|i| i[0] == i[1] && i[1] == i[2]));
+    let any_exposure = frames().any(|f| f.exposure_s.is_some());
+
+    let mut header: Vec<&str> = vec!["file"];
+    header.extend(if rig {
+        &["theta_deg", "rotary_deg"][..]
+    } else {
+        &["light_x", "light_y", "light_z"][..]
+    });
+    if any_intensity {
+        header.extend(if grey_intensity {
+            &["intensity"][..]
+        } else {
+            &["intensity_r", "intensity_g", "intensity_b"][..]
+        });
+    }
+    if any_exposure {
+        header.push("exposure_s");
+    }
+    let mut table = csv::Writer::from_writer(Vec::new());
+    let csv_err = |e: csv::Error| invalid(csv_path, e.to_string());
+    table.write_record(&header).map_err(csv_err)?;
+    for (name, f) in rows {
+        // `{}` prints the shortest text that parses back to the same f64.
+        let mut rec: Vec<String> = vec![name.to_string()];
+        match f.light {
+            FrameLight::Rig {
+                theta_deg,
+                rotary_deg,
+            } => rec.extend([theta_deg.to_string(), rotary_deg.to_string()]),
+            FrameLight::Dome { dir } => rec.extend(dir.map(|v| v.to_string())),
+        }
+        if any_intensity {
+            let i = f.intensity.unwrap_or([1.0; 3]);
+            let n = if grey_intensity { 1 } else { 3 };
+            rec.extend(i[..n].iter().map(|v| v.to_string()));
         }
         if any_exposure {
-            header.push("exposure_s");
+            rec.push(f.exposure_s.unwrap_or(1.0).to_string());
         }
-        let mut table = csv::Writer::from_writer(Vec::new());
-        let csv_err = |e: csv::Error| invalid(&csv_path, e.to_string());
-        table.write_record(&header).map_err(csv_err)?;
-        for (f, name) in frames.iter().zip(&names) {
-            // `{}` prints the shortest text that parses back to the same f64.
-            let mut rec: Vec<String> = vec![name.to_string()];
-            match f.light {
-                FrameLight::Rig {
-                    theta_deg,
-                    rotary_deg,
-                } => rec.extend([theta_deg.to_string(), rotary_deg.to_string()]),
-                FrameLight::Dome { dir } => rec.extend(dir.map(|v| v.to_string())),
-            }
-            if any_intensity {
-                let i = f.intensity.unwrap_or([1.0; 3]);
-                let n = if grey_intensity { 1 } else { 3 };
-                rec.extend(i[..n].iter().map(|v| v.to_string()));
-            }
-            if any_exposure {
-                rec.push(f.exposure_s.unwrap_or(1.0).to_string());
-            }
-            table.write_record(&rec).map_err(csv_err)?;
-        }
-        let bytes = table
-            .into_inner()
-            .map_err(|e| invalid(&csv_path, e.to_string()))?;
-        write_atomic(&csv_path, |file| file.write_all(&bytes))?;
+        table.write_record(&rec).map_err(csv_err)?;
+    }
+    table
+        .into_inner()
+        .map_err(|e| invalid(csv_path, e.to_string()))
+}
 
-        let toml_path = self.dir.join(CAPTURE_TOML);
-        let t = CaptureToml {
-            rotation_center_px: Some(geometry.rotation_center_px),
-            arc_azimuth_deg: Some(geometry.arc_azimuth_deg),
-            roi_px: Some(geometry.roi_px),
-            mm_per_px: Some(geometry.mm_per_px),
-            part_id: Some(geometry.part_id.clone()),
-            transfer: Some(Transfer::Linear),
-        };
-        let text = toml::to_string(&t).map_err(|e| invalid(&toml_path, e.to_string()))?;
-        write_atomic(&toml_path, |file| file.write_all(text.as_bytes()))
+/// `capture.toml` holding every key of `geometry` and `transfer`.
+pub(crate) fn capture_toml_text(
+    toml_path: &Path,
+    geometry: &CaptureGeometry,
+    transfer: Option<Transfer>,
+) -> Result<String, RigError> {
+    let t = CaptureToml {
+        rotation_center_px: Some(geometry.rotation_center_px),
+        arc_azimuth_deg: Some(geometry.arc_azimuth_deg),
+        roi_px: Some(geometry.roi_px),
+        mm_per_px: Some(geometry.mm_per_px),
+        part_id: Some(geometry.part_id.clone()),
+        transfer,
+    };
+    toml::to_string(&t).map_err(|e| invalid(toml_path, e.to_string()))
+}
+
+/// Decode an image completely (not just its header), as a resumed scan
+/// checks every frame it keeps: width, height and whether it is grey. A
+/// truncated or corrupt file is an error.
+pub fn verify_image(path: &Path) -> Result<(u32, u32, bool), RigError> {
+    let img = load_image_linear(path, None)?;
+    Ok((img.width, img.height, img.channels == 1))
+}
+
+/// Decode one image file to linear radiance as a capture folder does (per
+/// `transfer`; `None`: 8-bit sRGB, 16-bit and float linear), grey images as
+/// one channel, colour as three.
+pub fn load_image_linear(path: &Path, transfer: Option<Transfer>) -> Result<ImageF32, RigError> {
+    let (_, _, gray) = probe_image(path, path)?;
+    decode_image(path, path, transfer, if gray { 1 } else { 3 })
+}
+
+/// Read `capture.toml` of a folder with the checks [`FolderRig::open`]
+/// applies; a missing file is the empty table.
+pub fn read_capture_toml_of(dir: &Path) -> Result<CaptureToml, RigError> {
+    let path = dir.join(CAPTURE_TOML);
+    if path.exists() {
+        read_capture_toml(&path)
+    } else {
+        Ok(CaptureToml::default())
     }
 }
 

@@ -1,8 +1,12 @@
-//! Where images come from: the virtual rig, a capture folder, or (later) a
-//! hardware rig driven by commands. Every rig is a [`FrameSource`] that the
-//! builder pulls frames from, one situation at a time, from many threads.
+//! Where images come from: the virtual rig, a capture folder, or a hardware
+//! rig driven by commands. Every rig the builder reads is a [`FrameSource`]
+//! that it pulls frames from, one situation at a time, from many threads; a
+//! hardware rig is sequential, so it captures into a capture folder first
+//! ([`scan`], [`command`]) and the folder is the frame source.
 
+pub mod command;
 pub mod folder;
+pub mod scan;
 pub mod sim;
 
 use crate::image_buf::ImageF32;
