@@ -389,6 +389,10 @@ fn end_to_end_in_tmux() {
     tmux.send(&["b"]);
     tmux.wait_for("golden model built: 6 parts", long);
     tmux.send(&["Escape"]);
+    // Back on the station before the next key: an Escape and an F-key
+    // sent back to back can reach the station as one read, which crossterm
+    // may split as Esc, Esc-O, R.
+    tmux.wait_for("abtf-inspect · station", long);
     // A scratched part fails.
     tmux.send(&["F3"]);
     tmux.wait_for("Defect on virtual part scratch", long);
@@ -762,6 +766,118 @@ fn jobs_build_golden_from_capture_folders() {
             g.part_ids
         );
     }
+    jobs.shutdown();
+}
+
+#[test]
+fn jobs_inspect_a_part_on_the_command_rig() {
+    use crossterm::event::KeyCode;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = StationPaths::new(dir.path().join("reports"));
+    let bin = env!("CARGO_BIN_EXE_abtf-inspect");
+    let scan = |part: &str, seed: u64, caps: &Path| {
+        let out = Command::new(bin)
+            .args(["scan", "--profile", "quick", "--part", part])
+            .args(["--seed", &seed.to_string()])
+            .arg("--keep-captures")
+            .arg(caps)
+            .arg("--out")
+            .arg(dir.path().join(format!("{part}.abtf")))
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "scan --keep-captures: {out:?}");
+    };
+    // What the fake hardware rig "captures": a good virtual part's frames.
+    let source = dir.path().join("source");
+    scan("SRC-1", 4, &source);
+    for (k, part) in ["G-A", "G-B"].iter().enumerate() {
+        scan(part, 20 + k as u64, &paths.golden_inbox.join(part));
+    }
+    // A station profile: quick with a [rig.command] driving the fake rig.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/tools/fake-rig.sh");
+    let state = dir.path().join("rig-state");
+    std::fs::create_dir_all(&state).unwrap();
+    let pre = format!(
+        "\"env\", \"FAKE_RIG_DIR={}\", \"FAKE_RIG_SOURCE={}\", \"FAKE_RIG_LEDS=10\", \"sh\", {:?}",
+        state.display(),
+        source.display(),
+        script.display().to_string()
+    );
+    let quick =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("profiles/quick.toml"))
+            .unwrap();
+    std::fs::create_dir_all(&paths.profiles_dir).unwrap();
+    std::fs::write(
+        paths.profiles_dir.join("rig-a.toml"),
+        format!(
+            "{quick}\n[rig.command]\ntimeout_s = 30.0\nretries = 0\n\
+             setup = [{pre}, \"setup\"]\n\
+             select_led = [{pre}, \"led\", \"{{led}}\"]\n\
+             rotate = [{pre}, \"rotate\", \"{{rotary}}\", \"{{rotary_deg}}\"]\n\
+             capture = [{pre}, \"capture\", \"{{out}}\"]\n"
+        ),
+    )
+    .unwrap();
+    let mut jobs = Jobs::new(paths.clone());
+    let mut app = App::new(paths.clone());
+    app.profiles = abtf_inspect::tui::app::StationProfile::discover(&paths.profiles_dir);
+    app.profile = app.profiles.iter().position(|p| p.name == "rig-a").unwrap();
+    update(&mut app, key(KeyCode::F(8)));
+    update(&mut app, key(KeyCode::F(8)));
+    assert_eq!(app.rig, abtf_inspect::tui::app::Rig::Command);
+    update(&mut app, key(KeyCode::F(4)));
+    app.status = None;
+    let cmds = update(&mut app, key(KeyCode::Char('b')));
+    pump(
+        &mut app,
+        &mut jobs,
+        cmds,
+        |a| {
+            a.golden.job.is_none()
+                && (a.golden.summary.is_some()
+                    || a.status
+                        .as_ref()
+                        .is_some_and(|(_, m)| m.contains("not built")))
+        },
+        "the golden build",
+    );
+    assert_eq!(
+        app.golden.summary.as_ref().map(|g| g.parts),
+        Some(2),
+        "{:?}",
+        app.status
+    );
+    update(&mut app, key(KeyCode::Esc));
+    app.status = None;
+    let cmds = type_and_enter(&mut app, "H-1");
+    pump(
+        &mut app,
+        &mut jobs,
+        cmds,
+        |a| {
+            matches!(a.phase, Phase::Result(_) | Phase::Idle)
+                && a.run.count + usize::from(a.status.is_some()) > 0
+        },
+        "the hardware-rig verdict",
+    );
+    assert!(
+        matches!(app.phase, Phase::Result(_)),
+        "inspection failed: {:?}",
+        app.status
+    );
+    let captures: Vec<_> = std::fs::read_dir(paths.work_dir.join("captures"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(captures.len(), 1, "{captures:?}");
+    let frames = std::fs::read_dir(&captures[0])
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.file_name().to_string_lossy().starts_with("frame_"))
+        })
+        .count();
+    assert_eq!(frames, 80, "every situation captured once");
     jobs.shutdown();
 }
 

@@ -76,6 +76,10 @@ pub enum Rig {
     /// A capture folder per part in [`StationPaths::inbox`], written by the
     /// line's own capture software.
     Folder,
+    /// The hardware rig of the profile's `[rig.command]` (docs/rigs.md):
+    /// each part is captured into `station/captures/<part>_<UTC>/`, then
+    /// built and compared.
+    Command,
 }
 
 impl Rig {
@@ -83,6 +87,7 @@ impl Rig {
         match self {
             Rig::Virtual => "virtual",
             Rig::Folder => "capture folder",
+            Rig::Command => "hardware (commands)",
         }
     }
 }
@@ -684,7 +689,7 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                 rig: app.rig,
                 defect: match app.rig {
                     Rig::Virtual => app.defect,
-                    Rig::Folder => None,
+                    Rig::Folder | Rig::Command => None,
                 },
             })]
         }
@@ -709,16 +714,25 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
             }
             app.rig = match app.rig {
                 Rig::Virtual => Rig::Folder,
-                Rig::Folder => Rig::Virtual,
+                Rig::Folder => Rig::Command,
+                Rig::Command => Rig::Virtual,
             };
-            if app.rig == Rig::Folder {
-                app.set_status(
+            match app.rig {
+                Rig::Folder => app.set_status(
                     Level::Info,
                     format!(
                         "parts are read from capture folders {}/<part id>/",
                         app.paths.inbox.display()
                     ),
-                );
+                ),
+                Rig::Command => app.set_status(
+                    Level::Info,
+                    format!(
+                        "parts are captured by the [rig.command] of profile {} (docs/rigs.md)",
+                        app.profile_name()
+                    ),
+                ),
+                Rig::Virtual => app.status = None,
             }
             vec![]
         }
@@ -845,7 +859,7 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
             }
             let label = match app.rig {
                 Rig::Virtual => format!("scanning {GOLDEN_BUILD_PARTS} good parts"),
-                Rig::Folder => "reading the good parts' capture folders".to_string(),
+                Rig::Folder | Rig::Command => "reading the good parts' capture folders".to_string(),
             };
             app.golden.job = Some(GoldenJob {
                 label,

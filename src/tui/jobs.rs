@@ -449,6 +449,65 @@ fn scan_from(
     }
 }
 
+/// Capture `part_id` with the profile's `[rig.command]` into the capture
+/// folder `dir` (kept: it is the raw record, and `scan --resume` can finish
+/// an interrupted one), reporting each capture, then build `out` from it.
+fn scan_command(
+    profile: &Profile,
+    part_id: &str,
+    dir: &Path,
+    out: &Path,
+    cancel: &AtomicBool,
+    tx: &Sender<JobMsg>,
+) -> Result<(), ScanEnd> {
+    use crate::rig::scan::{CommandScan, ScanError, ScanEvent};
+    let t0 = Instant::now();
+    let mut last_thumb: Option<Instant> = None;
+    let scan = CommandScan {
+        profile,
+        part_id,
+        capture_dir: dir,
+        resume: false,
+    };
+    let mut progress = |e: &ScanEvent| match e {
+        ScanEvent::Opened { done, total, .. } => {
+            let _ = tx.send(JobMsg::ScanProgress {
+                done: *done,
+                total: *total,
+                elapsed_s: t0.elapsed().as_secs_f64(),
+            });
+        }
+        ScanEvent::Captured {
+            path, done, total, ..
+        } => {
+            let _ = tx.send(JobMsg::ScanProgress {
+                done: *done,
+                total: *total,
+                elapsed_s: t0.elapsed().as_secs_f64(),
+            });
+            if last_thumb.is_none_or(|t| t.elapsed() >= CAPTURE_THUMB_EVERY) {
+                last_thumb = Some(Instant::now());
+                if let Ok(img) = crate::rig::folder::load_image_linear(path, None) {
+                    let _ = tx.send(JobMsg::Capture(thumb_of_frame(&img, CAPTURE_THUMB_PX)));
+                }
+            }
+        }
+        ScanEvent::Notice(_) => {}
+    };
+    match scan.capture(&mut progress, cancel) {
+        Ok(_) => {}
+        Err(ScanError::Cancelled { .. }) => return Err(ScanEnd::Cancelled),
+        Err(e) => return Err(ScanEnd::Failed(format!("hardware rig: {e}"))),
+    }
+    match FolderRig::open(dir, Some(profile)) {
+        Ok(rig) => scan_from(&rig, profile, part_id, out, cancel, tx),
+        Err(e) => Err(ScanEnd::Failed(format!(
+            "capture folder {}: {e}",
+            dir.display()
+        ))),
+    }
+}
+
 /// Scan, compare, record: the whole inspection of one part.
 fn inspect(
     paths: &StationPaths,
@@ -494,6 +553,10 @@ fn inspect(
                     dir.display()
                 ))),
             }
+        }
+        Rig::Command => {
+            let dir = paths.work_dir.join("captures").join(&name);
+            scan_command(&profile, &req.part_id, &dir, &scan_path, cancel, tx)
         }
     };
     match scanned {
@@ -657,7 +720,7 @@ impl GoldenSource {
     fn new(rig: Rig, parts: usize) -> Self {
         match rig {
             Rig::Virtual => Self::Virtual(parts),
-            Rig::Folder => Self::Folders,
+            Rig::Folder | Rig::Command => Self::Folders,
         }
     }
 }

@@ -102,7 +102,7 @@ fn draw_settings(f: &mut Frame, app: &App, area: Rect) {
     let label = |s: &'static str| Span::styled(s, Style::new().fg(Color::DarkGray));
     let defect = match app.rig {
         super::app::Rig::Virtual => app.defect.map(|d| d.name()).unwrap_or("none"),
-        super::app::Rig::Folder => "-",
+        super::app::Rig::Folder | super::app::Rig::Command => "-",
     };
     let golden = match (&app.golden.summary, &app.golden.missing) {
         (Some(g), _) => Span::raw(format!(
@@ -169,11 +169,14 @@ fn draw_idle(f: &mut Frame, app: &App, area: Rect) {
                 " Its capture folder {}/<part id>/ is built,",
                 app.paths.inbox.display()
             )),
+            super::app::Rig::Command => {
+                Line::raw(" The hardware rig captures it under every lighting situation,")
+            }
         },
         Line::raw(" then it is compared with the golden model: PASS or FAIL."),
         Line::raw(""),
         Line::raw(" F3 chooses a defect the virtual rig puts on the next part;"),
-        Line::raw(" F8 switches between the virtual rig and capture folders."),
+        Line::raw(" F8 switches the rig: virtual, capture folders, hardware."),
     ];
     if app.golden.summary.is_none() {
         lines.push(Line::raw(""));
@@ -466,7 +469,7 @@ fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
                 " build a new model from {} good parts scanned now",
                 super::app::GOLDEN_BUILD_PARTS
             ),
-            super::app::Rig::Folder => format!(
+            super::app::Rig::Folder | super::app::Rig::Command => format!(
                 " build a new model from the good parts' capture folders in {}",
                 app.paths.golden_inbox.display()
             ),
