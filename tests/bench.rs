@@ -19,7 +19,15 @@ fn bench_writes_the_page_and_one_csv_per_knob() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench");
     let o = Command::new(bin())
-        .args(["bench", "--quick", "--only", "resample,numpy", "--repeats", "1", "--out"])
+        .args([
+            "bench",
+            "--quick",
+            "--only",
+            "resample,numpy",
+            "--repeats",
+            "1",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .expect("run bench");
@@ -40,10 +48,17 @@ fn bench_writes_the_page_and_one_csv_per_knob() {
         assert!(csv.lines().any(|l| l.starts_with(m)), "{m} missing: {csv}");
     }
     // Some method is on every front.
-    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
     let n = rows[0].len();
     for col in [n - 2, n - 1] {
-        assert!(rows.iter().any(|r| r[col] == "1"), "no Pareto point in column {col}: {csv}");
+        assert!(
+            rows.iter().any(|r| r[col] == "1"),
+            "no Pareto point in column {col}: {csv}"
+        );
     }
     let numpy = read(&out.join("numpy.csv"));
     assert!(numpy.contains("ours: scoring stage"), "{numpy}");
@@ -52,9 +67,12 @@ fn bench_writes_the_page_and_one_csv_per_knob() {
         eprintln!("notice: NumPy is not installed; the baseline was skipped");
         assert!(html.contains("Peer baseline skipped"));
     } else {
-        assert!(summary.contains("results agree"), "NumPy and ours disagree: {summary}");
+        assert!(
+            summary.contains("results agree"),
+            "NumPy and ours disagree: {summary}"
+        );
     }
-    // A rerun into the same folder replaces it; a foreign folder is refused.
+    // A folder that holds something else is refused.
     let foreign = dir.path().join("foreign");
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("x.txt"), "x").unwrap();
@@ -65,5 +83,8 @@ fn bench_writes_the_page_and_one_csv_per_knob() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("foreign") && err.contains("index.html"), "{err}");
+    assert!(
+        err.contains("foreign") && err.contains("index.html"),
+        "{err}"
+    );
 }

@@ -313,7 +313,13 @@ fn the_fused_pass_equals_the_reference_pass() {
             a.azimuth.compensated_situations > 0 || azimuth == AzimuthCompensation::OutsideGolden,
             "{what}: nothing compensated"
         );
-        let bits = |r: &CompareResult| r.anomaly.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let bits = |r: &CompareResult| {
+            r.anomaly
+                .data
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
         assert!(bits(a) == bits(b), "{what}: anomaly maps differ");
         assert_eq!(a.defects.len(), b.defects.len(), "{what}: defects");
         for (x, y) in a.defects.iter().zip(&b.defects) {
@@ -327,13 +333,33 @@ fn the_fused_pass_equals_the_reference_pass() {
         }
         for (i, (x, y)) in a.situations.iter().zip(&b.situations).enumerate() {
             let (x, y) = (&x.score, &y.score);
-            assert_eq!(x.gain.to_bits(), y.gain.to_bits(), "{what}: situation {i} gain");
             assert_eq!(
-                (x.scored_px, x.outside_px, x.non_finite_px, x.saturated_px, x.dark_px),
-                (y.scored_px, y.outside_px, y.non_finite_px, y.saturated_px, y.dark_px),
+                x.gain.to_bits(),
+                y.gain.to_bits(),
+                "{what}: situation {i} gain"
+            );
+            assert_eq!(
+                (
+                    x.scored_px,
+                    x.outside_px,
+                    x.non_finite_px,
+                    x.saturated_px,
+                    x.dark_px
+                ),
+                (
+                    y.scored_px,
+                    y.outside_px,
+                    y.non_finite_px,
+                    y.saturated_px,
+                    y.dark_px
+                ),
                 "{what}: situation {i} counts"
             );
-            assert_eq!(x.max_score.to_bits(), y.max_score.to_bits(), "{what}: situation {i}");
+            assert_eq!(
+                x.max_score.to_bits(),
+                y.max_score.to_bits(),
+                "{what}: situation {i}"
+            );
             assert!(
                 (x.sum_score - y.sum_score).abs() <= 1e-12 * y.sum_score.abs(),
                 "{what}: situation {i} sum {} vs {}",
@@ -1516,6 +1542,25 @@ fn speed_default_profile() {
     let mut best_compare = f64::INFINITY;
     let mut all = Vec::new();
     let mut cpu = Vec::new();
+    // SPEED_ONLY=plain or =compare: run only that (for `perf stat`).
+    let only = std::env::var("SPEED_ONLY").unwrap_or_default();
+    if !only.is_empty() {
+        for round in 0..rounds {
+            if only == "plain" {
+                plain();
+            } else {
+                compare(
+                    &golden,
+                    &sample,
+                    &profile,
+                    &dir.as_path().join(format!("out-{round}")),
+                    &opts,
+                )
+                .unwrap();
+            }
+        }
+        return;
+    }
     for round in 0..rounds {
         let c0 = process_cpu_s();
         let (tp, c) = plain();
@@ -1765,6 +1810,129 @@ fn skip_table() {
             rejects,
             good.len(),
             auc
+        );
+    }
+}
+
+/// Registration accuracy on the virtual rig, per material, for
+/// representations of the registration image (diagnostic):
+/// `cargo test --release --test compare registration_accuracy -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement: scans parts"]
+fn registration_accuracy() {
+    use abtf_inspect::eval::abtf_from_part;
+    use abtf_inspect::golden::registration_image;
+    use abtf_inspect::inspect::{RegisterOptions, register};
+    let name = std::env::var("REG_PROFILE").unwrap_or_else(|_| "quick".into());
+    let materials = std::env::var("REG_MATERIALS").unwrap_or_else(|_| "brushed-steel".into());
+    let n: u64 = std::env::var("REG_PARTS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(8);
+    for material in materials.split(',') {
+        let mut profile = Profile::builtin(&name).unwrap();
+        profile.sim.material = material.into();
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (profile.rig.roi.width, profile.rig.roi.height);
+        let (ref_path, ref_rig) = scan_with(
+            dir.path(),
+            &profile,
+            "ref",
+            7,
+            &[],
+            profile.acquisition.sample_type,
+        );
+        let ref_map = abtf_from_part(&ref_rig, w, h);
+        let opts = RegisterOptions::for_profile(&profile);
+        let mut errs = Vec::new();
+        for k in 0..n {
+            let (p, rig) = scan_with(
+                dir.path(),
+                &profile,
+                &format!("s{k}"),
+                100 + k,
+                &[],
+                profile.acquisition.sample_type,
+            );
+            let truth = ref_map.compose(&abtf_from_part(&rig, w, h).inverse());
+            let variant = std::env::var("REG_VARIANT").unwrap_or_default();
+            let img_of = |path: &Path| -> abtf_inspect::image_buf::ImageF32 {
+                let r = AbtfReader::open(path).unwrap();
+                if variant.is_empty() || variant == "grad" {
+                    return registration_image(&r).unwrap();
+                }
+                let table = r.header().situations.situations().to_vec();
+                if variant == "norm" {
+                    // Each plane divided by its mean before averaging.
+                    let spp = r.samples_per_plane();
+                    let mut acc = vec![0f64; spp];
+                    for i in 0..table.len() {
+                        let v = r.plane_f32(i).unwrap();
+                        let m = v.iter().map(|&x| f64::from(x)).sum::<f64>() / spp as f64;
+                        for (a, x) in acc.iter_mut().zip(v) {
+                            *a += f64::from(x) / m.max(1e-9);
+                        }
+                    }
+                    return abtf_inspect::image_buf::ImageF32 {
+                        width: r.header().width,
+                        height: r.header().height,
+                        channels: 1,
+                        data: acc
+                            .iter()
+                            .map(|&a| (a / table.len() as f64) as f32)
+                            .collect(),
+                    };
+                }
+                let (lo, hi): (f64, f64) = match variant.as_str() {
+                    "low" => (0.0, 30.0),
+                    "mid" => (30.0, 60.0),
+                    "high" => (60.0, 90.0),
+                    _ => (0.0, 90.0),
+                };
+                let spp = r.samples_per_plane();
+                let mut acc = vec![0f64; spp];
+                let mut k = 0;
+                for (i, s) in table.iter().enumerate() {
+                    if s.theta_deg >= lo && s.theta_deg < hi {
+                        let v = r.plane_f32(i).unwrap();
+                        for (a, x) in acc.iter_mut().zip(v) {
+                            *a += f64::from(x);
+                        }
+                        k += 1;
+                    }
+                }
+                abtf_inspect::image_buf::ImageF32 {
+                    width: r.header().width,
+                    height: r.header().height,
+                    channels: 1,
+                    data: acc.iter().map(|&a| (a / k as f64) as f32).collect(),
+                }
+            };
+            let ref_img = img_of(&ref_path);
+            let img = img_of(&p);
+            let mut o = opts.clone();
+            if variant == "grad" {
+                o.representation = abtf_inspect::inspect::Representation::GradientMagnitude;
+            }
+            let r = register(&ref_img, &img, &o).unwrap();
+            let g = r.golden_from_sample;
+            errs.push((
+                truth.rotation_deg,
+                g.rotation_deg - truth.rotation_deg,
+                g.dx_px - truth.dx_px,
+                g.dy_px - truth.dy_px,
+            ));
+        }
+        for e in &errs {
+            eprintln!(
+                "{material}: true rotation {:+.3}: error rotation {:+.4} deg, dx {:+.3}, dy {:+.3} px",
+                e.0, e.1, e.2, e.3
+            );
+        }
+        let worst = errs.iter().map(|e| e.1.abs()).fold(0.0, f64::max);
+        let worst_px = errs.iter().map(|e| e.2.hypot(e.3)).fold(0.0, f64::max);
+        eprintln!(
+            "{material}: worst rotation error {worst:.4} deg, worst shift error {worst_px:.3} px"
         );
     }
 }

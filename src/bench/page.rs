@@ -23,7 +23,7 @@ td:first-child,th:first-child{text-align:left}th{background:#f0f0f0}tr.front td:
 .note{background:#fff6d6;border-left:4px solid #e0b000;padding:.4em .8em;margin:.5em 0}\
 .bad{background:#fde2e1;border-left:4px solid #c0392b;padding:.4em .8em;margin:.5em 0}\
 .good{background:#e3f6e5;border-left:4px solid #2e8b3a;padding:.4em .8em;margin:.5em 0}\
-.plots{display:flex;flex-wrap:wrap;gap:1em}p.desc{max-width:60em}code{background:#f4f4f4;padding:0 .2em}";
+.plots{display:flex;flex-wrap:wrap;gap:1em}.wrap{overflow-x:auto}p.desc{max-width:60em}code{background:#f4f4f4;padding:0 .2em}";
 
 /// The 1-minute load average (`/proc/loadavg`), where there is one: the
 /// machine is shared, and timings are only comparable at a similar load.
@@ -152,7 +152,7 @@ fn section(o: &mut String, t: &KnobTable) {
         let _ = write!(o, "<div class=\"note\">{}</div>", esc(n));
     }
     let fronts: Vec<Vec<bool>> = t.plots.iter().map(|p| t.pareto(p)).collect();
-    o.push_str("<table><tr>");
+    o.push_str("<div class=\"wrap\"><table><tr>");
     for c in &t.columns {
         let _ = write!(o, "<th>{}</th>", esc(c));
     }
@@ -186,7 +186,7 @@ fn section(o: &mut String, t: &KnobTable) {
         }
         o.push_str("</tr>");
     }
-    o.push_str("</table>");
+    o.push_str("</table></div>");
     let _ = write!(
         o,
         "<p><a href=\"{}.csv\">{}.csv</a></p>",

@@ -40,7 +40,7 @@ use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::image_buf::ImageF32;
 use crate::inspect::deviation::SpreadModel;
-use crate::inspect::planes::{AzimuthBlend, blend_decoded};
+use crate::inspect::planes::{AzimuthBlend, RegistrationImage, blend_decoded};
 use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
 use rayon::prelude::*;
@@ -95,6 +95,17 @@ pub fn registration_image(reader: &AbtfReader) -> Result<ImageF32, GoldenError> 
         channels: 1,
         data: sum.iter().map(|&s| (s * scale) as f32).collect(),
     })
+}
+
+/// The registration image of `kind` of a part
+/// ([`crate::inspect::planes::registration_image_checked_with`]: non-finite
+/// values left out, deterministic): what a build registers parts on and
+/// what `compare` computes for a sample of a model of that kind.
+pub fn registration_image_of(
+    reader: &AbtfReader,
+    kind: RegistrationImage,
+) -> Result<ImageF32, GoldenError> {
+    Ok(crate::inspect::planes::registration_image_checked_with(reader, kind)?.0)
 }
 
 /// Smallest difference between two angles in degrees, wrapping at 360.
@@ -512,10 +523,12 @@ pub(crate) fn run(
         let d = done.fetch_add(1, Ordering::Relaxed) + 1;
         progress(&GoldenProgress::RegistrationImages { done: d, total });
     };
+    // An extension registers on the model's own kind of image.
+    let kind = prior.map_or(opts.registration_image, |g| g.info().registration_image);
     let reference: ImageF32 = match prior {
         Some(g) => g.registration_image().clone(),
         None => {
-            let img = registration_image(&inputs[0].reader)?;
+            let img = registration_image_of(&inputs[0].reader, kind)?;
             note_image();
             img
         }
@@ -534,7 +547,7 @@ pub(crate) fn run(
                     blend: None,
                 }
             } else {
-                let img = registration_image(&part.reader)?;
+                let img = registration_image_of(&part.reader, kind)?;
                 note_image();
                 let r = register(&reference, &img, &opts.register).map_err(|source| {
                     GoldenError::Register {
@@ -654,6 +667,7 @@ pub(crate) fn run(
                 ..opts.noise
             },
             parts: new_parts.clone(),
+            registration_image: kind,
         },
     };
     if u32::try_from(info.part_count).is_err() {

@@ -31,7 +31,7 @@ mod model;
 mod noise;
 mod welford;
 
-pub use builder::registration_image;
+pub use builder::{registration_image, registration_image_of};
 pub use model::{
     COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
     MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
@@ -40,7 +40,7 @@ pub use noise::NoiseModel;
 pub use welford::{RunningStats, sample_variance};
 
 use crate::abtf::AbtfError;
-use crate::inspect::planes::AzimuthCompensation;
+use crate::inspect::planes::{AzimuthCompensation, RegistrationImage};
 use crate::inspect::{RegisterError, RegisterOptions, Rigid};
 use crate::profile::{Profile, Resample};
 use crate::resample::ResampleError;
@@ -67,6 +67,9 @@ pub struct GoldenOptions {
     /// `compare` worse on the virtual rig for brushed steel and woven
     /// textile (`docs/golden-format.md`).
     pub azimuth: AzimuthCompensation,
+    /// The image parts are registered on; an extension uses the model's
+    /// own. Default: [`RegistrationImage::NormalizedMean`] (see there why).
+    pub registration_image: RegistrationImage,
     /// [`build_golden`]: replace a golden model already at the output path
     /// (atomically) instead of refusing. Never replaces anything that is not
     /// a golden model.
@@ -95,6 +98,7 @@ impl GoldenOptions {
             resample: Resample::Bilinear,
             register: RegisterOptions::default(),
             azimuth: AzimuthCompensation::Off,
+            registration_image: RegistrationImage::NormalizedMean,
             replace: false,
             cancel: None,
         }

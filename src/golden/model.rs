@@ -12,6 +12,7 @@ use super::welford::sample_variance;
 use super::{GoldenError, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, SampleType};
 use crate::image_buf::ImageF32;
+use crate::inspect::planes::RegistrationImage;
 use crate::profile::Resample;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -102,6 +103,15 @@ pub struct GoldenInfo {
     pub noise_model: NoiseModel,
     /// The parts, in the order they were added; the first is the reference.
     pub parts: Vec<GoldenPart>,
+    /// The image parts are registered on (`reference.abtf` holds the
+    /// reference's). New key (session 3); models without it are `mean`.
+    #[serde(default = "legacy_registration_image")]
+    pub registration_image: RegistrationImage,
+}
+
+/// What a model written before the key holds.
+fn legacy_registration_image() -> RegistrationImage {
+    RegistrationImage::Mean
 }
 
 /// An opened golden model: lazy (planes are read from the memory-mapped

@@ -35,8 +35,7 @@
 
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
-    PixelAccum, PointTaps, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel,
-    pixel_z,
+    PixelAccum, PointTaps, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel, pixel_z,
     score_plane,
 };
 use super::fused::{MonoPass, first_pass_mono, golden_plane, stored_f32};
@@ -44,7 +43,7 @@ use super::normalize::{estimate_gain, estimate_gain_frame};
 use super::output::{self, SummaryContext};
 use super::planes::{
     AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, PlaneCache, PlaneView, Recipe,
-    envelope_value, max_phi_step_deg, registration_image_checked,
+    envelope_value, max_phi_step_deg, registration_image_checked_with,
 };
 use super::select::auto_select;
 use super::verdict::{self, RuleOutcome, Verdict};
@@ -302,7 +301,8 @@ pub fn compare(
 
     // 2. Register.
     let t = Instant::now();
-    let (sample_reg, bad_per_plane) = registration_image_checked(&reader)?;
+    let (sample_reg, bad_per_plane) =
+        registration_image_checked_with(&reader, golden.info().registration_image)?;
     timings.registration_image_s = t.elapsed().as_secs_f64();
     if cancelled() {
         return Err(CompareError::Cancelled);
@@ -405,105 +405,105 @@ pub fn compare(
         vec![first_pass_mono(&pass, &first_order, &cancelled)?]
     } else {
         first_order
-        .par_chunks(chunk)
-        .map(|situations| {
-            let mut acc = PixelAccum::new(pixels, rank);
-            let mut stats = Vec::with_capacity(situations.len());
-            let spp = reader.samples_per_plane();
-            let mut decoded = vec![0f32; spp];
-            let mut cache = PlaneCache::new();
-            let mut warped = vec![0f32; spp];
-            let mut valid = Vec::new();
-            let mut plain = vec![0f32; spp];
-            let mut valid_plain = Vec::new();
-            let mut mean = vec![0f32; spp];
-            let mut m2 = vec![0f32; spp];
-            let mut spread = vec![0f32; spp];
-            let mut scratch = Vec::new();
-            let mut sat = Vec::new();
-            // A part plane as the cache holds it: decoded and warped into
-            // the golden frame (a warp is linear: blending warped planes is
-            // warping the blend; the second pass blends in the same order).
-            let mut decode_warp = |j: usize, buf: &mut [f32]| -> Result<(), CompareError> {
-                PlaneView::open(&reader, j)?.decode_into(&mut decoded);
-                wmap.warp_slice(&decoded, ch, buf);
-                Ok(())
-            };
-            for &i in situations {
-                if cancelled() {
-                    return Err(CompareError::Cancelled);
-                }
-                // The sample at golden situation i: its planes blended at
-                // sample-frame azimuth φ_i − ψ, in the golden frame.
-                let recipe = blend.recipe(i);
-                cache.blend_into(recipe, &mut warped, &mut decode_warp)?;
-                wmap.validity(&warped, ch, &mut valid);
-                let mut st = SituationScore {
-                    non_finite_values: bad_per_plane.get(i).copied().unwrap_or(0),
-                    ..SituationScore::default()
+            .par_chunks(chunk)
+            .map(|situations| {
+                let mut acc = PixelAccum::new(pixels, rank);
+                let mut stats = Vec::with_capacity(situations.len());
+                let spp = reader.samples_per_plane();
+                let mut decoded = vec![0f32; spp];
+                let mut cache = PlaneCache::new();
+                let mut warped = vec![0f32; spp];
+                let mut valid = Vec::new();
+                let mut plain = vec![0f32; spp];
+                let mut valid_plain = Vec::new();
+                let mut mean = vec![0f32; spp];
+                let mut m2 = vec![0f32; spp];
+                let mut spread = vec![0f32; spp];
+                let mut scratch = Vec::new();
+                let mut sat = Vec::new();
+                // A part plane as the cache holds it: decoded and warped into
+                // the golden frame (a warp is linear: blending warped planes is
+                // warping the blend; the second pass blends in the same order).
+                let mut decode_warp = |j: usize, buf: &mut [f32]| -> Result<(), CompareError> {
+                    PlaneView::open(&reader, j)?.decode_into(&mut decoded);
+                    wmap.warp_slice(&decoded, ch, buf);
+                    Ok(())
                 };
-                let two_values = envelope && !recipe.is_single(i);
-                if two_values {
-                    // And the plane itself, uncompensated (usually held by
-                    // the cache: it is one of the blended planes).
-                    cache.blend_into(&Recipe::single(i), &mut plain, &mut decode_warp)?;
-                    wmap.validity(&plain, ch, &mut valid_plain);
-                }
-                golden.mean_plane(i, &mut mean)?;
-                // The spread the golden builder stored, or (an older model)
-                // the same computed here.
-                if !golden.stored_spread_plane(i, &mut spread)? {
-                    golden.m2_plane(i, &mut m2)?;
-                    spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
-                }
-                // The gain from the interpolated value, also for the
-                // envelope: the uncompensated one is biased by the very
-                // azimuth shift being compensated (with it the synthetic
-                // turned sheen of tests/compare.rs failed, peak score 9.3).
-                let g = estimate_gain_frame(
-                    &warped,
-                    &mean,
-                    &valid,
-                    width as usize,
-                    ch,
-                    lim.dark,
-                    lim.saturated,
-                    &mut scratch,
-                );
-                st.gain = g.gain;
-                st.gain_samples = g.samples;
-                st.rejected = !(g.gain >= 1.0 / MAX_GAIN_FACTOR && g.gain <= MAX_GAIN_FACTOR);
-                if two_values {
-                    // The envelope.
-                    let gain = g.gain as f32;
-                    for ((w, &p), &m) in warped.iter_mut().zip(&plain).zip(&mean) {
-                        *w = envelope_value(p, *w, m * gain);
+                for &i in situations {
+                    if cancelled() {
+                        return Err(CompareError::Cancelled);
                     }
-                    for (v, &vp) in valid.iter_mut().zip(&valid_plain) {
-                        *v = *v && vp;
+                    // The sample at golden situation i: its planes blended at
+                    // sample-frame azimuth φ_i − ψ, in the golden frame.
+                    let recipe = blend.recipe(i);
+                    cache.blend_into(recipe, &mut warped, &mut decode_warp)?;
+                    wmap.validity(&warped, ch, &mut valid);
+                    let mut st = SituationScore {
+                        non_finite_values: bad_per_plane.get(i).copied().unwrap_or(0),
+                        ..SituationScore::default()
+                    };
+                    let two_values = envelope && !recipe.is_single(i);
+                    if two_values {
+                        // And the plane itself, uncompensated (usually held by
+                        // the cache: it is one of the blended planes).
+                        cache.blend_into(&Recipe::single(i), &mut plain, &mut decode_warp)?;
+                        wmap.validity(&plain, ch, &mut valid_plain);
                     }
-                }
-                if !st.rejected {
-                    score_plane(
-                        i as u32,
+                    golden.mean_plane(i, &mut mean)?;
+                    // The spread the golden builder stored, or (an older model)
+                    // the same computed here.
+                    if !golden.stored_spread_plane(i, &mut spread)? {
+                        golden.m2_plane(i, &mut m2)?;
+                        spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                    }
+                    // The gain from the interpolated value, also for the
+                    // envelope: the uncompensated one is biased by the very
+                    // azimuth shift being compensated (with it the synthetic
+                    // turned sheen of tests/compare.rs failed, peak score 9.3).
+                    let g = estimate_gain_frame(
                         &warped,
-                        &valid,
-                        inside,
                         &mean,
-                        &spread,
+                        &valid,
+                        width as usize,
                         ch,
-                        (1.0 / g.gain) as f32,
-                        &lim,
-                        low,
-                        &mut acc,
-                        &mut st,
+                        lim.dark,
+                        lim.saturated,
+                        &mut scratch,
                     );
+                    st.gain = g.gain;
+                    st.gain_samples = g.samples;
+                    st.rejected = !(g.gain >= 1.0 / MAX_GAIN_FACTOR && g.gain <= MAX_GAIN_FACTOR);
+                    if two_values {
+                        // The envelope.
+                        let gain = g.gain as f32;
+                        for ((w, &p), &m) in warped.iter_mut().zip(&plain).zip(&mean) {
+                            *w = envelope_value(p, *w, m * gain);
+                        }
+                        for (v, &vp) in valid.iter_mut().zip(&valid_plain) {
+                            *v = *v && vp;
+                        }
+                    }
+                    if !st.rejected {
+                        score_plane(
+                            i as u32,
+                            &warped,
+                            &valid,
+                            inside,
+                            &mean,
+                            &spread,
+                            ch,
+                            (1.0 / g.gain) as f32,
+                            &lim,
+                            low,
+                            &mut acc,
+                            &mut st,
+                        );
+                    }
+                    stats.push((i, st));
                 }
-                stats.push((i, st));
-            }
-            Ok((acc, stats))
-        })
-        .collect::<Result<_, CompareError>>()?
+                Ok((acc, stats))
+            })
+            .collect::<Result<_, CompareError>>()?
     };
     let mut stats: Vec<SituationScore> = pass
         .iter()

@@ -159,9 +159,15 @@ unsafe fn score_mono_avx2(
     // SAFETY: AVX2 is enabled here; the sizes were checked by score_mono.
     unsafe {
         match (plane.b.is_some(), plane.plain.is_some()) {
-            (false, false) => avx2::body::<false, false>(plane, situation, gain, lim, low, acc, stats),
-            (false, true) => avx2::body::<false, true>(plane, situation, gain, lim, low, acc, stats),
-            (true, false) => avx2::body::<true, false>(plane, situation, gain, lim, low, acc, stats),
+            (false, false) => {
+                avx2::body::<false, false>(plane, situation, gain, lim, low, acc, stats)
+            }
+            (false, true) => {
+                avx2::body::<false, true>(plane, situation, gain, lim, low, acc, stats)
+            }
+            (true, false) => {
+                avx2::body::<true, false>(plane, situation, gain, lim, low, acc, stats)
+            }
             (true, true) => avx2::body::<true, true>(plane, situation, gain, lim, low, acc, stats),
         }
     }
@@ -229,11 +235,20 @@ mod avx2 {
         let mut sum_hi = _mm256_setzero_pd();
         // The stored golden value as the reader makes it: NaN → 0,
         // ±∞ → ±MAX.
-        let fix = |x: __m256| {
-            let x = _mm256_blendv_ps(x, zero, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x));
-            _mm256_min_ps(_mm256_max_ps(x, fmin), fmax)
-        };
-        let finite = |x: __m256| _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(x, abs_mask), inf);
+        // Macros, not closures: a closure is a function of its own, not
+        // compiled with AVX2, and not inlined.
+        macro_rules! fix {
+            ($x:expr) => {{
+                let x = $x;
+                let x = _mm256_blendv_ps(x, zero, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x));
+                _mm256_min_ps(_mm256_max_ps(x, fmin), fmax)
+            }};
+        }
+        macro_rules! finite {
+            ($x:expr) => {
+                _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps($x, abs_mask), inf)
+            };
+        }
         let mut q = 0;
         while q < n8 {
             // SAFETY: q + 8 <= n and every slice holds at least n values
@@ -247,12 +262,15 @@ mod avx2 {
                 let a = _mm256_loadu_ps(pa.add(q));
                 let v = if TWO {
                     let b = _mm256_loadu_ps(pb.add(q));
-                    _mm256_add_ps(_mm256_add_ps(zero, _mm256_mul_ps(wa, a)), _mm256_mul_ps(wb, b))
+                    _mm256_add_ps(
+                        _mm256_add_ps(zero, _mm256_mul_ps(wa, a)),
+                        _mm256_mul_ps(wb, b),
+                    )
                 } else {
                     a
                 };
-                let m = fix(_mm256_loadu_ps(pm.add(q)));
-                let sd = fix(_mm256_loadu_ps(psd.add(q)));
+                let m = fix!(_mm256_loadu_ps(pm.add(q)));
+                let sd = fix!(_mm256_loadu_ps(psd.add(q)));
                 let (s, valid) = if ENVELOPE {
                     let p = _mm256_loadu_ps(pp.add(q));
                     let t = _mm256_mul_ps(m, gain_v);
@@ -261,10 +279,11 @@ mod avx2 {
                     let hi = _mm256_blendv_ps(p, v, le);
                     let e = _mm256_min_ps(_mm256_max_ps(t, lo), hi);
                     let any_nan = _mm256_add_ps(_mm256_add_ps(p, v), t);
-                    let e = _mm256_blendv_ps(e, nan, _mm256_cmp_ps::<_CMP_UNORD_Q>(any_nan, any_nan));
-                    (e, _mm256_and_ps(finite(v), finite(p)))
+                    let e =
+                        _mm256_blendv_ps(e, nan, _mm256_cmp_ps::<_CMP_UNORD_Q>(any_nan, any_nan));
+                    (e, _mm256_and_ps(finite!(v), finite!(p)))
                 } else {
-                    (v, finite(v))
+                    (v, finite!(v))
                 };
                 let sat_m = _mm256_or_ps(
                     _mm256_cmp_ps::<_CMP_UNORD_Q>(m, m),
@@ -286,25 +305,34 @@ mod avx2 {
                 let ok2 = _mm256_andnot_ps(sat_m, ok1);
                 let ok3 = _mm256_andnot_ps(dark_m, ok2);
                 let scored = _mm256_andnot_ps(sat_s, ok3);
-                let as_i = _mm256_castps_si256;
-                c_out = _mm256_sub_epi32(c_out, as_i(_mm256_andnot_ps(ins, _mm256_castsi256_ps(none))));
-                c_nf = _mm256_sub_epi32(c_nf, as_i(_mm256_andnot_ps(valid, ins)));
-                c_sat = _mm256_sub_epi32(
-                    _mm256_sub_epi32(c_sat, as_i(_mm256_and_ps(ok1, sat_m))),
-                    as_i(_mm256_and_ps(ok3, sat_s)),
+
+                c_out = _mm256_sub_epi32(
+                    c_out,
+                    _mm256_castps_si256(_mm256_andnot_ps(ins, _mm256_castsi256_ps(none))),
                 );
-                c_dark = _mm256_sub_epi32(c_dark, as_i(_mm256_and_ps(ok2, dark_m)));
-                c_sc = _mm256_sub_epi32(c_sc, as_i(scored));
+                c_nf = _mm256_sub_epi32(c_nf, _mm256_castps_si256(_mm256_andnot_ps(valid, ins)));
+                c_sat = _mm256_sub_epi32(
+                    _mm256_sub_epi32(c_sat, _mm256_castps_si256(_mm256_and_ps(ok1, sat_m))),
+                    _mm256_castps_si256(_mm256_and_ps(ok3, sat_s)),
+                );
+                c_dark = _mm256_sub_epi32(c_dark, _mm256_castps_si256(_mm256_and_ps(ok2, dark_m)));
+                c_sc = _mm256_sub_epi32(c_sc, _mm256_castps_si256(scored));
                 let az = _mm256_and_ps(z, abs_mask);
                 let am = _mm256_and_ps(az, scored);
-                maxb = _mm256_max_epu32(maxb, as_i(am));
+                maxb = _mm256_max_epu32(maxb, _mm256_castps_si256(am));
                 sum_lo = _mm256_add_pd(sum_lo, _mm256_cvtps_pd(_mm256_castps256_ps128(am)));
                 sum_hi = _mm256_add_pd(sum_hi, _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(am)));
                 _mm256_storeu_ps(sap.add(q), _mm256_add_ps(_mm256_loadu_ps(sap.add(q)), am));
-                let k = _mm256_sub_epi32(_mm256_loadu_si256(scp.add(q).cast()), as_i(scored));
+                let k = _mm256_sub_epi32(
+                    _mm256_loadu_si256(scp.add(q).cast()),
+                    _mm256_castps_si256(scored),
+                );
                 _mm256_storeu_si256(scp.add(q).cast(), k);
                 let over = _mm256_and_ps(scored, _mm256_cmp_ps::<_CMP_GT_OQ>(az, low_v));
-                let ol = _mm256_sub_epi32(_mm256_loadu_si256(olp.add(q).cast()), as_i(over));
+                let ol = _mm256_sub_epi32(
+                    _mm256_loadu_si256(olp.add(q).cast()),
+                    _mm256_castps_si256(over),
+                );
                 _mm256_storeu_si256(olp.add(q).cast(), ol);
                 let t0 = _mm256_loadu_ps(t0p.add(q));
                 let t1 = _mm256_loadu_ps(t1p.add(q));
@@ -415,16 +443,7 @@ fn body<const TWO: bool, const ENVELOPE: bool>(
         ..Counts::default()
     };
     body_range::<TWO, ENVELOPE>(
-        plane,
-        situation,
-        gain,
-        lim,
-        low,
-        acc,
-        stats,
-        0,
-        [0.0; 8],
-        init,
+        plane, situation, gain, lim, low, acc, stats, 0, [0.0; 8], init,
     );
 }
 
@@ -476,7 +495,11 @@ fn body_range<const TWO: bool, const ENVELOPE: bool>(
         let mut c = Counts::default();
         for q in 0..len {
             let ins = inside[q];
-            let v = if TWO { 0.0 + wa * a[q] + wb * b[q] } else { a[q] };
+            let v = if TWO {
+                0.0 + wa * a[q] + wb * b[q]
+            } else {
+                a[q]
+            };
             let m = stored_f32(mean[q]);
             let sd = stored_f32(spread[q]);
             let (s, valid) = if ENVELOPE {
@@ -1041,96 +1064,116 @@ mod tests {
                 .collect()
         };
         for (two, envelope) in [(false, false), (false, true), (true, false), (true, true)] {
-          for portable in [false, true] {
-            let mut fused = Rank2Accum::new(n);
-            let mut slow = PixelAccum::new(n, 2);
-            let (mut st_f, mut st_s) = (SituationScore::default(), SituationScore::default());
-            for sit in 0..7u32 {
-                let a = plane(3 * sit);
-                let b = plane(3 * sit + 1);
-                let own = plane(3 * sit + 2);
-                let gain = 1.0 + 0.03 * f64::from(sit) - 0.1;
-                let (wa, wb) = (0.3f32, 0.7f32);
-                let mp = MonoPlane {
-                    a: &a,
-                    b: two.then_some((&b[..], wa, wb)),
-                    plain: envelope.then_some(&own[..]),
-                    inside: &inside,
-                    mean: &mean,
-                    spread: &spread,
-                };
-                let mut f = SituationScore::default();
-                if portable {
-                    dispatch(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
-                } else {
-                    score_mono(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
-                }
-                // The plane pass: the reader's view of the golden values,
-                // the blend and the envelope in a buffer, then score_plane.
-                let m: Vec<f32> = mean.iter().map(|&v| stored_f32(v)).collect();
-                let sd: Vec<f32> = spread.iter().map(|&v| stored_f32(v)).collect();
-                let mut warped: Vec<f32> = (0..n).map(|p| mp.value(p)).collect();
-                let mut valid: Vec<bool> =
-                    (0..n).map(|p| inside[p] && warped[p].is_finite()).collect();
-                if envelope {
-                    for p in 0..n {
-                        valid[p] = valid[p] && own[p].is_finite();
-                        warped[p] = envelope_value(own[p], warped[p], m[p] * gain as f32);
+            for portable in [false, true] {
+                let mut fused = Rank2Accum::new(n);
+                let mut slow = PixelAccum::new(n, 2);
+                let (mut st_f, mut st_s) = (SituationScore::default(), SituationScore::default());
+                for sit in 0..7u32 {
+                    let a = plane(3 * sit);
+                    let b = plane(3 * sit + 1);
+                    let own = plane(3 * sit + 2);
+                    let gain = 1.0 + 0.03 * f64::from(sit) - 0.1;
+                    let (wa, wb) = (0.3f32, 0.7f32);
+                    let mp = MonoPlane {
+                        a: &a,
+                        b: two.then_some((&b[..], wa, wb)),
+                        plain: envelope.then_some(&own[..]),
+                        inside: &inside,
+                        mean: &mean,
+                        spread: &spread,
+                    };
+                    let mut f = SituationScore::default();
+                    if portable {
+                        dispatch(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
+                    } else {
+                        score_mono(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
                     }
+                    // The plane pass: the reader's view of the golden values,
+                    // the blend and the envelope in a buffer, then score_plane.
+                    let m: Vec<f32> = mean.iter().map(|&v| stored_f32(v)).collect();
+                    let sd: Vec<f32> = spread.iter().map(|&v| stored_f32(v)).collect();
+                    let mut warped: Vec<f32> = (0..n).map(|p| mp.value(p)).collect();
+                    let mut valid: Vec<bool> =
+                        (0..n).map(|p| inside[p] && warped[p].is_finite()).collect();
+                    if envelope {
+                        for p in 0..n {
+                            valid[p] = valid[p] && own[p].is_finite();
+                            warped[p] = envelope_value(own[p], warped[p], m[p] * gain as f32);
+                        }
+                    }
+                    let mut s = SituationScore::default();
+                    score_plane(
+                        sit,
+                        &warped,
+                        &valid,
+                        &inside,
+                        &m,
+                        &sd,
+                        1,
+                        (1.0 / gain) as f32,
+                        &LIM,
+                        2.5,
+                        &mut slow,
+                        &mut s,
+                    );
+                    let what = format!(
+                        "two {two}, envelope {envelope}, portable {portable}, situation {sit}"
+                    );
+                    assert_eq!(
+                        (
+                            f.outside_px,
+                            f.non_finite_px,
+                            f.saturated_px,
+                            f.dark_px,
+                            f.scored_px
+                        ),
+                        (
+                            s.outside_px,
+                            s.non_finite_px,
+                            s.saturated_px,
+                            s.dark_px,
+                            s.scored_px
+                        ),
+                        "{what}: counts"
+                    );
+                    assert_eq!(f.max_score.to_bits(), s.max_score.to_bits(), "{what}: max");
+                    assert!(
+                        (f.sum_score - s.sum_score).abs() <= 1e-12 * s.sum_score.abs(),
+                        "{what}: sum {} vs {}",
+                        f.sum_score,
+                        s.sum_score
+                    );
+                    st_f.scored_px += f.scored_px;
+                    st_s.scored_px += s.scored_px;
                 }
-                let mut s = SituationScore::default();
-                score_plane(
-                    sit,
-                    &warped,
-                    &valid,
-                    &inside,
-                    &m,
-                    &sd,
-                    1,
-                    (1.0 / gain) as f32,
-                    &LIM,
-                    2.5,
-                    &mut slow,
-                    &mut s,
-                );
-                let what = format!(
-                    "two {two}, envelope {envelope}, portable {portable}, situation {sit}"
-                );
+                assert!(st_f.scored_px > 0);
                 assert_eq!(
-                    (f.outside_px, f.non_finite_px, f.saturated_px, f.dark_px, f.scored_px),
-                    (s.outside_px, s.non_finite_px, s.saturated_px, s.dark_px, s.scored_px),
-                    "{what}: counts"
+                    st_f.scored_px, st_s.scored_px,
+                    "scored pixels over situations"
                 );
-                assert_eq!(f.max_score.to_bits(), s.max_score.to_bits(), "{what}: max");
-                assert!(
-                    (f.sum_score - s.sum_score).abs() <= 1e-12 * s.sum_score.abs(),
-                    "{what}: sum {} vs {}",
-                    f.sum_score,
-                    s.sum_score
+                let got = fused.into_pixel_accum();
+                assert_eq!(
+                    got.scores(),
+                    slow.scores(),
+                    "two {two}, envelope {envelope}: scores"
                 );
-                st_f.scored_px += f.scored_px;
-                st_s.scored_px += s.scored_px;
+                assert_eq!(got.max_abs(), slow.max_abs(), "max |z|");
+                assert_eq!(
+                    got.signed_max()
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<_>>(),
+                    slow.signed_max()
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect::<Vec<_>>(),
+                    "signed max"
+                );
+                assert_eq!(got.arg_max(), slow.arg_max(), "arg max");
+                assert_eq!(got.mean_abs(), slow.mean_abs(), "mean |z|");
+                assert_eq!(got.scored(), slow.scored(), "scored");
+                assert_eq!(got.over_low(), slow.over_low(), "over low");
             }
-            assert!(st_f.scored_px > 0);
-            let got = fused.into_pixel_accum();
-            assert_eq!(got.scores(), slow.scores(), "two {two}, envelope {envelope}: scores");
-            assert_eq!(got.max_abs(), slow.max_abs(), "max |z|");
-            assert_eq!(
-                got.signed_max()
-                    .iter()
-                    .map(|v| v.to_bits())
-                    .collect::<Vec<_>>(),
-                slow.signed_max()
-                    .iter()
-                    .map(|v| v.to_bits())
-                    .collect::<Vec<_>>(),
-                "signed max"
-            );
-            assert_eq!(got.arg_max(), slow.arg_max(), "arg max");
-            assert_eq!(got.mean_abs(), slow.mean_abs(), "mean |z|");
-            assert_eq!(got.scored(), slow.scored(), "scored");
-            assert_eq!(got.over_low(), slow.over_low(), "over low");
-          }
         }
     }
 }
@@ -1176,10 +1219,15 @@ mod timing {
         }
         let ns = (thread_cpu_s() - t0) * 1e9 / (reps * band.len()) as f64;
         eprintln!("warp {ns:.3} ns/px");
-        let mean: Vec<f32> = (0..band.len()).map(|i| 10.0 + (i % 89) as f32 * 0.1).collect();
+        let mean: Vec<f32> = (0..band.len())
+            .map(|i| 10.0 + (i % 89) as f32 * 0.1)
+            .collect();
         let spread = vec![0.3f32; band.len()];
         let inside = vec![true; band.len()];
-        let lim = ScoreLimits { saturated: 98.0, dark: 0.1 };
+        let lim = ScoreLimits {
+            saturated: 98.0,
+            dark: 0.1,
+        };
         for (two, env) in [(false, false), (true, true)] {
             let mut acc = Rank2Accum::new(band.len());
             let mut st = SituationScore::default();

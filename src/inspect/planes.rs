@@ -210,7 +210,7 @@ pub fn registration_image_checked(reader: &AbtfReader) -> Result<(ImageF32, Vec<
             |(mut acc, mut cnt, mut buf), (i, bad)| {
                 *bad = PlaneView::open(reader, i)?.decode_into(&mut buf);
                 if ch == 1 {
-                    accumulate_mono(&mut acc, &mut cnt, &buf);
+                    accumulate_mono(&mut acc, &mut cnt, &buf, 1.0);
                     return Ok::<_, AbtfError>((acc, cnt, buf));
                 }
                 for ((a, c), px) in acc.iter_mut().zip(cnt.iter_mut()).zip(buf.chunks_exact(ch)) {
@@ -254,35 +254,190 @@ pub fn registration_image_checked(reader: &AbtfReader) -> Result<(ImageF32, Vec<
     Ok((image, bad_per_plane))
 }
 
+/// What image of a part registration aligns (`golden.json` →
+/// `registration_image`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RegistrationImage {
+    /// The mean over situations of the channel mean (models before session
+    /// 3; `golden::registration_image`).
+    Mean,
+    /// The same with every situation first divided by its own mean over
+    /// the frame, so that each situation counts alike (the default of new
+    /// models).
+    ///
+    /// Why: in the plain mean a few bright situations dominate, and on a
+    /// near-mirror material those are the specular ones, whose highlight
+    /// follows the light, not the part. Measured on the virtual rig (quick
+    /// profile, 12 brushed-steel parts against a reference): the largest
+    /// rotation error 0.069° with the plain mean (proportional to the
+    /// relative rotation, +2.5 %), 0.016° normalized; mid-θ situations alone
+    /// 0.10°, grazing ones alone 0.012°; coated plastic and woven textile
+    /// unchanged (0.011° and 0.033° against 0.014° and 0.031°). It also
+    /// cancels LED drift per situation before registration sees it.
+    NormalizedMean,
+}
+
+impl RegistrationImage {
+    /// `mean` or `normalized-mean`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Mean => "mean",
+            Self::NormalizedMean => "normalized-mean",
+        }
+    }
+}
+
+/// Planes per work item of the registration image: the partial sums of
+/// each item are added in item order, so the image does not depend on the
+/// number of threads.
+const REG_CHUNK: usize = 16;
+
+/// The registration image of `kind` (see [`registration_image_checked`]
+/// for the handling of non-finite values), and the non-finite stored values
+/// per plane. Deterministic: fixed chunks of planes, summed in order.
+pub fn registration_image_checked_with(
+    reader: &AbtfReader,
+    kind: RegistrationImage,
+) -> Result<(ImageF32, Vec<u64>), AbtfError> {
+    let h = reader.header();
+    let (width, height, ch) = (h.width, h.height, h.channels as usize);
+    let pixels = width as usize * height as usize;
+    let spp = reader.samples_per_plane();
+    let n = reader.plane_count();
+    let planes: Vec<usize> = (0..n).collect();
+    struct Part {
+        sum: Vec<f64>,
+        finite: Vec<u32>,
+        bad: Vec<u64>,
+        /// Planes that entered (a normalized plane with no positive mean
+        /// does not).
+        used: usize,
+    }
+    let parts: Vec<Part> = planes
+        .par_chunks(REG_CHUNK)
+        .map(|chunk| {
+            let mut part = Part {
+                sum: vec![0f64; pixels],
+                finite: vec![0u32; pixels],
+                bad: Vec::with_capacity(chunk.len()),
+                used: 0,
+            };
+            let mut buf = vec![0f32; spp];
+            for &i in chunk {
+                let bad = PlaneView::open(reader, i)?.decode_into(&mut buf);
+                part.bad.push(bad);
+                let weight = match kind {
+                    RegistrationImage::Mean => 1.0,
+                    RegistrationImage::NormalizedMean => {
+                        let (s, c) = buf
+                            .iter()
+                            .filter(|v| v.is_finite())
+                            .fold((0f64, 0u64), |(s, c), &v| (s + f64::from(v), c + 1));
+                        let m = s / c.max(1) as f64;
+                        if m > 0.0 && m.is_finite() {
+                            1.0 / m
+                        } else {
+                            continue;
+                        }
+                    }
+                };
+                part.used += 1;
+                if ch == 1 {
+                    accumulate_mono(&mut part.sum, &mut part.finite, &buf, weight);
+                    continue;
+                }
+                for ((a, c), px) in part
+                    .sum
+                    .iter_mut()
+                    .zip(part.finite.iter_mut())
+                    .zip(buf.chunks_exact(ch))
+                {
+                    for &v in px {
+                        if v.is_finite() {
+                            *a += f64::from(v) * weight;
+                            *c += 1;
+                        }
+                    }
+                }
+            }
+            Ok(part)
+        })
+        .collect::<Result<_, AbtfError>>()?;
+    let mut sum = vec![0f64; pixels];
+    let mut finite = vec![0u32; pixels];
+    let mut bad_per_plane = Vec::with_capacity(n);
+    let mut used = 0usize;
+    for p in parts {
+        for (a, b) in sum.iter_mut().zip(&p.sum) {
+            *a += b;
+        }
+        for (a, b) in finite.iter_mut().zip(&p.finite) {
+            *a += b;
+        }
+        bad_per_plane.extend(p.bad);
+        used += p.used;
+    }
+    let full = (used * ch) as u32;
+    let scale = 1.0 / (used.max(1) as f64 * ch as f64);
+    let data = sum
+        .iter()
+        .zip(&finite)
+        .map(|(&s, &c)| match c {
+            0 => f32::NAN,
+            c if c == full => (s * scale) as f32,
+            c => (s / f64::from(c)) as f32,
+        })
+        .collect();
+    Ok((
+        ImageF32 {
+            width,
+            height,
+            channels: 1,
+            data,
+        },
+        bad_per_plane,
+    ))
+}
+
 /// One plane of one channel into the registration image's sums: the
 /// finite values added in f64 and counted (branch-free, so that it
 /// vectorizes; AVX2 where the CPU has it).
-fn accumulate_mono(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
+fn accumulate_mono(acc: &mut [f64], cnt: &mut [u32], values: &[f32], weight: f64) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above).
-        unsafe { accumulate_mono_avx2(acc, cnt, values) };
+        unsafe { accumulate_mono_avx2(acc, cnt, values, weight) };
         return;
     }
-    accumulate_mono_body(acc, cnt, values);
+    accumulate_mono_body(acc, cnt, values, weight);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn accumulate_mono_avx2(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
-    accumulate_mono_body(acc, cnt, values);
+fn accumulate_mono_avx2(acc: &mut [f64], cnt: &mut [u32], values: &[f32], weight: f64) {
+    accumulate_mono_body(acc, cnt, values, weight);
 }
 
 #[inline(always)]
-fn accumulate_mono_body(acc: &mut [f64], cnt: &mut [u32], values: &[f32]) {
+fn accumulate_mono_body(acc: &mut [f64], cnt: &mut [u32], values: &[f32], weight: f64) {
     let n = acc.len().min(cnt.len()).min(values.len());
     let (acc, cnt, values) = (&mut acc[..n], &mut cnt[..n], &values[..n]);
+    if weight == 1.0 {
+        for i in 0..n {
+            let v = values[i];
+            let f = v.is_finite();
+            // Adding +0 where the value is not finite leaves the sum as it
+            // is (sums of finite values; a NaN never enters).
+            acc[i] += f64::from(if f { v } else { 0.0 });
+            cnt[i] += u32::from(f);
+        }
+        return;
+    }
     for i in 0..n {
         let v = values[i];
         let f = v.is_finite();
-        // Adding +0 where the value is not finite leaves the sum as it is
-        // (sums of finite values; a NaN never enters).
-        acc[i] += f64::from(if f { v } else { 0.0 });
+        acc[i] += f64::from(if f { v } else { 0.0 }) * weight;
         cnt[i] += u32::from(f);
     }
 }

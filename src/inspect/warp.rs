@@ -89,6 +89,8 @@ struct RowGroups {
     base: Vec<u32>,
     sel: Vec<u8>,
     fast: Vec<bool>,
+    /// Bit k: pixel k is inside the sample (the others are NaN).
+    lanes: Vec<u8>,
     /// Per pixel, the bilinear weights (a copy of the taps', contiguous).
     tx: Vec<f32>,
     ty: Vec<f32>,
@@ -101,29 +103,38 @@ impl RowGroups {
         let mut base = vec![0u32; groups];
         let mut sel = vec![0u8; groups];
         let mut fast = vec![false; groups];
+        let mut lanes = vec![0u8; groups];
         for g in 0..groups {
             let px = g * GROUP..(g + 1) * GROUP;
-            if !inside[px.clone()].iter().all(|&b| b) {
+            // The lanes inside the sample; the others are NaN, their loads
+            // (from the same rows) unused.
+            let ins: u8 = (0..GROUP)
+                .filter(|&k| inside[g * GROUP + k])
+                .fold(0, |m, k| m | 1 << k);
+            if ins == 0 {
                 continue;
             }
             let t = &taps[px];
-            // Every pixel's taps must be the unclamped 2×2 block.
-            let block = t.iter().all(|t| {
-                t.b == t.a + 1 && t.c as usize == t.a as usize + w && t.d == t.c + 1
+            let lane_in = |k: usize| (ins >> k) & 1 == 1;
+            // Every inside pixel's taps must be the unclamped 2×2 block.
+            let block = t.iter().enumerate().all(|(k, t)| {
+                !lane_in(k)
+                    || (t.b == t.a + 1 && t.c as usize == t.a as usize + w && t.d == t.c + 1)
             });
             if !block {
                 continue;
             }
-            // a_k − k, and its smallest value over the group.
-            let off: Vec<i64> = t
+            // a_k − k over the inside lanes, and its smallest value.
+            let off: Vec<(usize, i64)> = t
                 .iter()
                 .enumerate()
-                .map(|(k, t)| i64::from(t.a) - k as i64)
+                .filter(|&(k, _)| lane_in(k))
+                .map(|(k, t)| (k, i64::from(t.a) - k as i64))
                 .collect();
-            let lo = off.iter().copied().min().unwrap_or(0);
+            let lo = off.iter().map(|o| o.1).min().unwrap_or(0);
             let mut bits = 0u8;
-            let mut ok = true;
-            for (k, &o) in off.iter().enumerate() {
+            let mut ok = lo >= 0;
+            for &(k, o) in &off {
                 match o - lo {
                     0 => {}
                     d if d == w as i64 => bits |= 1 << k,
@@ -132,17 +143,18 @@ impl RowGroups {
             }
             // The three rows read (9 values each) lie inside the plane.
             let rows = if bits == 0 { 2 } else { 3 };
-            let last = lo as usize + (rows - 1) * w + GROUP + 1;
-            if ok && last <= n {
+            if ok && lo as usize + (rows - 1) * w + GROUP < n {
                 base[g] = lo as u32;
                 sel[g] = bits;
                 fast[g] = true;
+                lanes[g] = ins;
             }
         }
         Self {
             base,
             sel,
             fast,
+            lanes,
             tx: taps.iter().map(|t| t.tx).collect(),
             ty: taps.iter().map(|t| t.ty).collect(),
         }
@@ -489,7 +501,16 @@ impl WarpMap {
             if g.fast[gi]
                 && let Some(b) = (g.base[gi] as usize).checked_sub(src_start)
             {
-                done = group_fast::<AVX2>(src, b, w, g.sel[gi], &g.tx[q..], &g.ty[q..], o);
+                done = group_fast::<AVX2>(
+                    src,
+                    b,
+                    w,
+                    g.sel[gi],
+                    g.lanes[gi],
+                    &g.tx[q..],
+                    &g.ty[q..],
+                    o,
+                );
             }
             if !done {
                 for (k, v) in o.iter_mut().enumerate() {
@@ -537,6 +558,7 @@ impl WarpMap {
                     pixel: q as u32,
                     base: (g.base[gi] as usize - src_start) as u32,
                     sel: g.sel[gi],
+                    lanes: g.lanes[gi],
                 });
             } else {
                 slow.extend((q..q + GROUP).map(|p| p as u32));
@@ -582,8 +604,16 @@ impl WarpMap {
                     let o: &mut [f32; GROUP] = (&mut out[q - p0..q - p0 + GROUP])
                         .try_into()
                         .expect("group of eight");
-                    if !group_fast::<false>(src, fg.base as usize, w, fg.sel, &g.tx[q..], &g.ty[q..], o)
-                    {
+                    if !group_fast::<false>(
+                        src,
+                        fg.base as usize,
+                        w,
+                        fg.sel,
+                        fg.lanes,
+                        &g.tx[q..],
+                        &g.ty[q..],
+                        o,
+                    ) {
                         for (k, v) in o.iter_mut().enumerate() {
                             *v = self.sample_offset(src, plan.src_start, q + k);
                         }
@@ -769,6 +799,7 @@ fn group_fast<const AVX2: bool>(
     b: usize,
     w: usize,
     sel: u8,
+    lanes: u8,
     tx: &[f32],
     ty: &[f32],
     out: &mut [f32; GROUP],
@@ -800,6 +831,11 @@ fn group_fast<const AVX2: bool>(
         // SAFETY: only instantiated with AVX2 = true inside functions that
         // enable AVX2 (`range_mono_avx2`, called after the CPU check).
         unsafe { group_avx2(r0, r1, r2, sel, tx, ty, out) };
+        for (k, o) in out.iter_mut().enumerate() {
+            if (lanes >> k) & 1 == 0 {
+                *o = f32::NAN;
+            }
+        }
         return true;
     }
     // Every row loaded whole, the lanes chosen by bit masks: a selection
@@ -815,7 +851,8 @@ fn group_fast<const AVX2: bool>(
         let top = sa + tx[k] * (sb - sa);
         let bottom = sc + tx[k] * (sd - sc);
         let v = top + ty[k] * (bottom - top);
-        let nan = 0u32.wrapping_sub(u32::from(!v.is_finite()));
+        let bad = !v.is_finite() | ((lanes >> k) & 1 == 0);
+        let nan = 0u32.wrapping_sub(u32::from(bad));
         out[k] = f32::from_bits((f32::NAN.to_bits() & nan) | (v.to_bits() & !nan));
     }
     true
@@ -845,6 +882,8 @@ struct FastGroup {
     pixel: u32,
     base: u32,
     sel: u8,
+    /// Bit k: lane k is inside the sample.
+    lanes: u8,
 }
 
 /// The vector groups of a plan, AVX2.
@@ -897,7 +936,12 @@ unsafe fn planned_groups_avx2(
             let bottom = _mm256_add_ps(sc, _mm256_mul_ps(tx, _mm256_sub_ps(sd, sc)));
             let v = _mm256_add_ps(top, _mm256_mul_ps(ty, _mm256_sub_ps(bottom, top)));
             let finite = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs_mask), inf);
-            _mm256_storeu_ps(op.add(q - p0), _mm256_blendv_ps(nan, v, finite));
+            let lanes = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                _mm256_and_si256(_mm256_set1_epi32(i32::from(fg.lanes)), bits),
+                bits,
+            ));
+            let keep = _mm256_and_ps(finite, lanes);
+            _mm256_storeu_ps(op.add(q - p0), _mm256_blendv_ps(nan, v, keep));
         }
     }
 }
@@ -930,19 +974,23 @@ unsafe fn planned_groups_f16_avx2(
         // SAFETY: the caller's contract (values b .. b + 9 of each row read
         // lie inside the plane).
         unsafe {
-            let ld = |v: usize| _mm256_cvtph_ps(_mm_loadu_si128(sp.add(2 * v).cast()));
+            macro_rules! ld {
+                ($v:expr) => {
+                    _mm256_cvtph_ps(_mm_loadu_si128(sp.add(2 * ($v)).cast()))
+                };
+            }
             let m = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
                 _mm256_and_si256(_mm256_set1_epi32(i32::from(fg.sel)), bits),
                 bits,
             ));
-            let (a1, b1) = (ld(b + w), ld(b + w + 1));
+            let (a1, b1) = (ld!(b + w), ld!(b + w + 1));
             let (a2, b2) = if fg.sel == 0 {
                 (a1, b1)
             } else {
-                (ld(b + 2 * w), ld(b + 2 * w + 1))
+                (ld!(b + 2 * w), ld!(b + 2 * w + 1))
             };
-            let sa = _mm256_blendv_ps(ld(b), a1, m);
-            let sb = _mm256_blendv_ps(ld(b + 1), b1, m);
+            let sa = _mm256_blendv_ps(ld!(b), a1, m);
+            let sb = _mm256_blendv_ps(ld!(b + 1), b1, m);
             let sc = _mm256_blendv_ps(a1, a2, m);
             let sd = _mm256_blendv_ps(b1, b2, m);
             let tx = _mm256_loadu_ps(txp.add(q));
@@ -951,7 +999,12 @@ unsafe fn planned_groups_f16_avx2(
             let bottom = _mm256_add_ps(sc, _mm256_mul_ps(tx, _mm256_sub_ps(sd, sc)));
             let v = _mm256_add_ps(top, _mm256_mul_ps(ty, _mm256_sub_ps(bottom, top)));
             let finite = _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs_mask), inf);
-            _mm256_storeu_ps(op.add(q - p0), _mm256_blendv_ps(nan, v, finite));
+            let lanes = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                _mm256_and_si256(_mm256_set1_epi32(i32::from(fg.lanes)), bits),
+                bits,
+            ));
+            let keep = _mm256_and_ps(finite, lanes);
+            _mm256_storeu_ps(op.add(q - p0), _mm256_blendv_ps(nan, v, keep));
         }
     }
 }
@@ -978,11 +1031,15 @@ fn group_avx2(
             _mm256_and_si256(_mm256_set1_epi32(i32::from(sel)), bits),
             bits,
         ));
-        let ld = |r: &[f32; GROUP + 1], k: usize| _mm256_loadu_ps(r.as_ptr().add(k));
-        let sa = _mm256_blendv_ps(ld(r0, 0), ld(r1, 0), m);
-        let sb = _mm256_blendv_ps(ld(r0, 1), ld(r1, 1), m);
-        let sc = _mm256_blendv_ps(ld(r1, 0), ld(r2, 0), m);
-        let sd = _mm256_blendv_ps(ld(r1, 1), ld(r2, 1), m);
+        macro_rules! ld {
+            ($r:expr, $k:expr) => {
+                _mm256_loadu_ps($r.as_ptr().add($k))
+            };
+        }
+        let sa = _mm256_blendv_ps(ld!(r0, 0), ld!(r1, 0), m);
+        let sb = _mm256_blendv_ps(ld!(r0, 1), ld!(r1, 1), m);
+        let sc = _mm256_blendv_ps(ld!(r1, 0), ld!(r2, 0), m);
+        let sd = _mm256_blendv_ps(ld!(r1, 1), ld!(r2, 1), m);
         let tx = _mm256_loadu_ps(tx.as_ptr());
         let ty = _mm256_loadu_ps(ty.as_ptr());
         let top = _mm256_add_ps(sa, _mm256_mul_ps(tx, _mm256_sub_ps(sb, sa)));
