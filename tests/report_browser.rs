@@ -342,3 +342,142 @@ fn batch_index_loads_without_errors() {
     let console = console_messages(&log);
     assert!(console.is_empty(), "console messages: {console:#?}");
 }
+
+/// Runs the binary; panics with its stderr when it fails.
+fn cli(args: &[&std::ffi::OsStr]) {
+    let o = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
+        .args(args)
+        .output()
+        .expect("run abtf-inspect");
+    assert!(
+        o.status.success(),
+        "abtf-inspect {args:?}: {}\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn the_viewer_relights_a_scattered_dome_capture_with_the_shared_weights() {
+    // Real photographs under 12 scattered lights (samples/psm-cat): build,
+    // a one-part golden model, compare, report, all through the command line.
+    let Some(bin) = chromium() else { return };
+    let dir = tempfile::tempdir().expect("temp dir");
+    let d = dir.path();
+    let cat = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/psm-cat");
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let abtf = d.join("cat.abtf");
+    cli(&[
+        os("build").as_ref(),
+        cat.as_os_str(),
+        os("--out").as_ref(),
+        abtf.as_os_str(),
+    ]);
+    let golden = d.join("golden");
+    cli(&[
+        os("golden").as_ref(),
+        os("--profile").as_ref(),
+        os("quick").as_ref(),
+        os("--out").as_ref(),
+        golden.as_os_str(),
+        abtf.as_os_str(),
+    ]);
+    let cmp = d.join("compare");
+    cli(&[
+        os("compare").as_ref(),
+        os("--profile").as_ref(),
+        os("quick").as_ref(),
+        os("--golden").as_ref(),
+        golden.as_os_str(),
+        os("--sample").as_ref(),
+        abtf.as_os_str(),
+        os("--out").as_ref(),
+        cmp.as_os_str(),
+    ]);
+    let report = artifacts().join("reports").join("scattered");
+    let _ = std::fs::remove_dir_all(&report);
+    cli(&[
+        os("report").as_ref(),
+        os("--compare").as_ref(),
+        cmp.as_os_str(),
+        os("--out").as_ref(),
+        report.as_os_str(),
+    ]);
+    assert!(
+        report.join("viewer-data.js").is_file(),
+        "no relighting viewer for the scattered table"
+    );
+
+    let url = format!("{}#selftest", file_url(&report.join("index.html")));
+    let (dom, log) = run_chromium(
+        &bin,
+        &["--virtual-time-budget=15000".into(), "--dump-dom".into()],
+        &url,
+    );
+    std::fs::write(artifacts().join("chromium-scattered.log"), &log).expect("write log");
+    let text = pre_text(&dom, "selftest").expect("no #selftest in the dumped DOM");
+    let st: serde_json::Value = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("#selftest is not JSON ({e}): {text:.300}"));
+    assert_eq!(st["scattered"], true, "{st:.300}");
+    assert_eq!(st["ok"], true, "self-test failed: {st:.600}");
+    let console = console_messages(&log);
+    assert!(console.is_empty(), "console messages: {console:#?}");
+    let changed = st["changed_px"].as_u64().unwrap_or(0);
+    let total = st["total_px"].as_u64().unwrap_or(1);
+    assert!(
+        changed * 10 > total,
+        "only {changed} of {total} canvas pixels changed between lights {} and {}",
+        st["light_a"],
+        st["light_b"]
+    );
+    assert!(
+        st["cpu_max_diff"].as_f64().unwrap_or(f64::INFINITY) <= 3.0,
+        "golden panel against the CPU transcription: {st:.600}"
+    );
+
+    // The page's weights are lighting::SituationTable::weights.
+    let table = abtf_inspect::abtf::AbtfReader::open(&golden.join("mean.abtf"))
+        .expect("mean")
+        .header()
+        .situations
+        .clone();
+    assert!(table.grid().is_none(), "psm-cat should be scattered");
+    let n = table.situations().len();
+    let cases = st["weights_scattered"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    assert!(cases.len() > 250, "only {} weight cases", cases.len());
+    let mut outside = 0;
+    for c in &cases {
+        let v: Vec<f64> = c
+            .as_array()
+            .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())
+            .unwrap_or_default();
+        let (theta, phi) = (v[0], v[1]);
+        let mut js = vec![0.0; n];
+        for pair in v[2..].chunks(2) {
+            js[pair[0] as usize] += pair[1];
+        }
+        let mut rust = vec![0.0; n];
+        let dir = abtf_inspect::lighting::dir_from_angles(theta, phi);
+        for (i, w) in table.weights(dir).expect("weights") {
+            rust[i] += w;
+        }
+        if rust.iter().filter(|w| **w > 0.0).count() <= 2 {
+            outside += 1;
+        }
+        for (k, (a, b)) in js.iter().zip(&rust).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-9,
+                "θ {theta} φ {phi}: situation {k} has weight {a} in the page, {b} in Rust"
+            );
+        }
+    }
+    // The cases cover the hull's outside (nearest-edge rule) as well as inside.
+    assert!(
+        outside > 20 && outside < cases.len() - 20,
+        "{outside} of {} cases outside",
+        cases.len()
+    );
+}

@@ -76,7 +76,8 @@ pub fn evaluate(
         f64::from(settings.max_defect_count),
         defects.len() as f64,
     );
-    let area: f64 = defects.iter().map(|d| d.area_mm2).sum();
+    // Summing from +0: an empty f64 sum is −0, which summary.json would print as -0.0.
+    let area: f64 = defects.iter().map(|d| d.area_mm2).fold(0.0, |a, b| a + b);
     rule(
         "max_defect_area_mm2".into(),
         settings.max_defect_area_mm2,

@@ -58,10 +58,6 @@ pub enum RenderError {
         #[source]
         source: crate::abtf::AbtfError,
     },
-    #[error(
-        "{path}: situations do not form a θ × φ grid; relighting scattered (dome) tables needs issue 7"
-    )]
-    NotAGrid { path: PathBuf },
     #[error("{path}: {message}")]
     Input { path: PathBuf, message: String },
     #[error("{path}: {source}")]

@@ -92,6 +92,8 @@ pub fn fmt_num(v: f64) -> String {
     if !v.is_finite() {
         return "–".into();
     }
+    // −0 prints as 0.
+    let v = v + 0.0;
     let a = v.abs();
     let s = if a >= 1000.0 {
         format!("{v:.0}")
@@ -463,6 +465,7 @@ mod tests {
     #[test]
     fn numbers_are_short() {
         assert_eq!(fmt_num(0.0), "0");
+        assert_eq!(fmt_num(-0.0), "0");
         assert_eq!(fmt_num(1234.5), "1234");
         assert_eq!(fmt_num(12.345), "12.35");
         assert_eq!(fmt_num(-0.0001), "-0.000".replace("-0.000", "0"));

@@ -9,6 +9,13 @@
 // the last ring and to the horizon. The browser test compares the weights
 // this file computes with the Rust ones (`#selftest`).
 //
+// Scattered (dome, .lp) tables: `lighting::Triangulation::weights_at`
+// transcribed too, over the triangulation viewer.rs embeds (meta.scattered):
+// the azimuthal equidistant projection of the light, barycentric weights of
+// the first triangle holding it (INSIDE_TOL as in Rust), else the nearest
+// point of the hull boundary; a vertex's weight is split equally among the
+// situations it stands for (merged near-duplicates).
+//
 // Data: window.ABTF_VIEWER_DATA from viewer-data.js (a script, because
 // file:// pages may not fetch). Planes are 8-bit sqrt codes with one scale
 // per plane, value = (q / 255)^2 * scale, four channel-planes per RGBA8 texel,
@@ -112,7 +119,85 @@
     return clamp(z / Math.sin(fadeDeg * Math.PI / 180.0), 0.0, 1.0);
   }
 
+  // lighting::dir_from_angles
+  function dirFromAngles(thetaDeg, phiDeg) {
+    var t = thetaDeg * (Math.PI / 180.0), p = phiDeg * (Math.PI / 180.0);
+    var st = Math.sin(t);
+    return [st * Math.cos(p), st * Math.sin(p), Math.cos(t)];
+  }
+
+  // lighting::scattered::project: the unit disk, θ clamped to 90°.
+  function project(d) {
+    var len = Math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    if (!isFinite(len) || len <= 0.0) return null;
+    var x = d[0] / len, y = d[1] / len, z = d[2] / len;
+    var rho = Math.sqrt(x * x + y * y);
+    var r = Math.min(Math.atan2(rho, z), Math.PI / 2) / (Math.PI / 2);
+    if (rho > 0.0) return [r * x / rho, r * y / rho];
+    return z > 0.0 ? [0.0, 0.0] : [1.0, 0.0];
+  }
+
+  var INSIDE_TOL = 1e-12; // lighting::scattered::INSIDE_TOL
+
+  function cross2(o, a, b) {
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  }
+
+  // lighting::scattered::Triangulation::weights_at, expanded to situations
+  // (ScatteredWeights::expand): {idx: [...], w: [...]}, one entry per
+  // situation with a positive weight, in vertex order.
+  function scatteredWeightsAt(S, p) {
+    var V = S.verts, nv = V.length;
+    if (!(isFinite(p[0]) && isFinite(p[1]))) p = [0.0, 0.0];
+    var vert, vw;
+    if (nv === 0) return { idx: [], w: [] };
+    if (nv === 1) {
+      vert = [0]; vw = [1.0];
+    } else {
+      var found = false;
+      for (var t = 0; t < S.tris.length && !found; t++) {
+        var tri = S.tris[t], a = V[tri[0]], b = V[tri[1]], c = V[tri[2]];
+        var area = cross2(a, b, c);
+        var w = [cross2(p, b, c) / area, cross2(p, c, a) / area, cross2(p, a, b) / area];
+        if (w[0] >= -INSIDE_TOL && w[1] >= -INSIDE_TOL && w[2] >= -INSIDE_TOL) {
+          w = w.map(function (x) { return Math.max(x, 0.0); });
+          var sum = w[0] + w[1] + w[2];
+          if (sum > 0.0 && isFinite(sum)) {
+            vert = tri.slice(); vw = w.map(function (x) { return x / sum; });
+            found = true;
+          }
+        }
+      }
+      if (!found) {
+        var best = Infinity, bk = -1, bt = 0.0;
+        for (var k = 0; k < S.hull.length; k++) {
+          var A = V[S.hull[k][0]], B = V[S.hull[k][1]];
+          var dx = B[0] - A[0], dy = B[1] - A[1], len2 = dx * dx + dy * dy;
+          var tt = len2 > 0.0 ? clamp(((p[0] - A[0]) * dx + (p[1] - A[1]) * dy) / len2, 0.0, 1.0) : 0.0;
+          var qx = A[0] + tt * dx - p[0], qy = A[1] + tt * dy - p[1];
+          var d2 = qx * qx + qy * qy;
+          if (d2 < best) { best = d2; bk = k; bt = tt; }
+        }
+        if (bk >= 0) { vert = S.hull[bk].slice(); vw = [1.0 - bt, bt]; } else { vert = [0]; vw = [1.0]; }
+      }
+    }
+    var idx = [], out = [];
+    for (var q = 0; q < vert.length; q++) {
+      if (!(vw[q] > 0.0)) continue;
+      var m = S.members[vert[q]], share = vw[q] / Math.max(m.length, 1);
+      for (var j = 0; j < m.length; j++) { idx.push(m[j]); out.push(share); }
+    }
+    return { idx: idx, w: out };
+  }
+
+  // lighting::scattered::Triangulation::weights (θ, φ in degrees)
+  function scatteredWeights(S, thetaDeg, phiDeg) {
+    if (!isFinite(thetaDeg) || !isFinite(phiDeg)) return scatteredWeightsAt(S, [0.0, 0.0]);
+    return scatteredWeightsAt(S, project(dirFromAngles(thetaDeg, phiDeg)) || [0.0, 0.0]);
+  }
+
   window.abtfGridWeights = gridWeights;
+  window.abtfScatteredWeights = scatteredWeights;
 
   // ---------------------------------------------------------------------
   // Page wiring
@@ -148,6 +233,9 @@
   var M = D.meta;
   var W = M.width, H = M.height, CH = M.channels;
   var thetas = M.thetas_deg, phis = M.phis_deg;
+  // A scattered table (dome, .lp): the triangulation, else null (a grid).
+  var SC = M.scattered || null;
+  var NTERMS = 8; // weight slots of the shader (a grid uses 4 + the pole plane)
   var canvas = document.getElementById('gl');
   var gl = canvas.getContext('webgl2', { preserveDrawingBuffer: true, antialias: false });
   if (!gl) {
@@ -166,8 +254,8 @@
     'precision highp float; precision highp int; precision highp sampler2DArray;\n' +
     'uniform highp sampler2DArray uGolden; uniform highp sampler2DArray uSample;\n' +
     'uniform highp sampler2D uMask;\n' +
-    'uniform int uIdx[5]; uniform float uWt[5]; uniform float uScaleG[5];\n' +
-    'uniform int uIdxS[5]; uniform float uWtS[5]; uniform float uScaleS[5];\n' +
+    'uniform int uIdx[8]; uniform float uWt[8]; uniform float uScaleG[8];\n' +
+    'uniform int uIdxS[8]; uniform float uWtS[8]; uniform float uScaleS[8];\n' +
     'uniform int uW; uniform int uH; uniform int uCh; uniform int uTiles; uniform int uGap;\n' +
     'uniform float uExposure; uniform float uVis; uniform float uDiffRange;\n' +
     'out vec4 outColor;\n' +
@@ -179,7 +267,7 @@
     '}\n' +
     'vec4 relight(bool golden, ivec2 p) {\n' +
     '  vec4 acc = vec4(0.0);\n' +
-    '  for (int k = 0; k < 5; k++) {\n' +
+    '  for (int k = 0; k < 8; k++) {\n' +
     '    float w = golden ? uWt[k] : uWtS[k];\n' +
     '    if (w <= 0.0) continue;\n' +
     '    float s = golden ? uScaleG[k] : uScaleS[k];\n' +
@@ -301,18 +389,34 @@
 
   var state = { theta: 30.0, phi: 0.0, ev: 0.0, drange: 0.25 };
 
-  // The five planes and weights of the light: four grid situations and the
-  // pole plane (plane index M.pole_plane).
+  // The planes and weights of the light, NTERMS slots: for a grid four
+  // situations and the pole plane (plane index M.pole_plane); for a
+  // scattered table the situations of up to three vertices. Unused slots
+  // weigh 0. (More than NTERMS situations only when merged near-duplicates
+  // crowd one light: the largest weights are kept and renormalized.)
   function lightTerms(theta, phi) {
-    var gw = gridWeights(thetas, phis, theta, phi);
-    var idx = gw.idx.concat([M.pole_plane]);
-    var w = gw.w.concat([gw.pole]);
+    var gw, idx, w;
+    if (SC) {
+      var sw = scatteredWeights(SC, theta, phi);
+      idx = sw.idx.slice(); w = sw.w.slice();
+      if (idx.length > NTERMS) {
+        var order = idx.map(function (_, k) { return k; }).sort(function (a, b) { return w[b] - w[a]; }).slice(0, NTERMS);
+        var kept = order.map(function (k) { return w[k]; }), tot = kept.reduce(function (a, b) { return a + b; }, 0);
+        idx = order.map(function (k) { return idx[k]; }); w = kept.map(function (x) { return x / tot; });
+      }
+      gw = { idx: idx.slice(), w: w.slice(), pole: 0.0 };
+    } else {
+      gw = gridWeights(thetas, phis, theta, phi);
+      idx = gw.idx.concat([M.pole_plane]);
+      w = gw.w.concat([gw.pole]);
+    }
+    while (idx.length < NTERMS) { idx.push(0); w.push(0.0); }
     return { gw: gw, idx: idx, w: w };
   }
 
   function exposureOf(terms) {
     var white = 0.0;
-    for (var k = 0; k < 5; k++) white += terms.w[k] * M.white[terms.idx[k]];
+    for (var k = 0; k < terms.w.length; k++) white += terms.w[k] * M.white[terms.idx[k]];
     return Math.pow(2.0, state.ev) / (white > 0.0 ? white : 1.0);
   }
 
@@ -360,13 +464,28 @@
       dctx.beginPath(); dctx.arc(cw / 2, chh / 2, R * ring / 90, 0, 2 * Math.PI); dctx.stroke();
     }
     var weightOf = {};
-    for (var k = 0; k < 4; k++) if (terms.gw.w[k] > 0) weightOf[terms.gw.idx[k]] = (weightOf[terms.gw.idx[k]] || 0) + terms.gw.w[k];
-    for (var ip = 0; ip < phis.length; ip++) {
-      for (var it = 0; it < thetas.length; it++) {
-        var i = ip * thetas.length + it, xy = domeXY(thetas[it], phis[ip]);
-        var wv = weightOf[i] || 0;
-        dctx.fillStyle = wv > 0 ? 'rgba(255,200,60,' + (0.35 + 0.65 * wv) + ')' : '#7a869e';
-        dctx.beginPath(); dctx.arc(xy[0], xy[1], wv > 0 ? 2 + 3 * wv : 1.2, 0, 2 * Math.PI); dctx.fill();
+    for (var k = 0; k < terms.gw.w.length; k++) if (terms.gw.w[k] > 0) weightOf[terms.gw.idx[k]] = (weightOf[terms.gw.idx[k]] || 0) + terms.gw.w[k];
+    var dot = function (i, theta, phi) {
+      var xy = domeXY(theta, phi), wv = weightOf[i] || 0;
+      dctx.fillStyle = wv > 0 ? 'rgba(255,200,60,' + (0.35 + 0.65 * wv) + ')' : '#7a869e';
+      dctx.beginPath(); dctx.arc(xy[0], xy[1], wv > 0 ? 2 + 3 * wv : (SC ? 2.2 : 1.2), 0, 2 * Math.PI); dctx.fill();
+    };
+    if (SC) {
+      // The triangulation's edges, faintly, then the situations.
+      dctx.strokeStyle = '#2c3546';
+      var R0 = R, cx = cw / 2, cy = chh / 2;
+      SC.tris.forEach(function (t) {
+        dctx.beginPath();
+        for (var q = 0; q <= 3; q++) {
+          var v = SC.verts[t[q % 3]], x = cx + R0 * v[0], y = cy - R0 * v[1];
+          if (q === 0) dctx.moveTo(x, y); else dctx.lineTo(x, y);
+        }
+        dctx.stroke();
+      });
+      SC.dirs_deg.forEach(function (d, i) { dot(i, d[0], d[1]); });
+    } else {
+      for (var ip = 0; ip < phis.length; ip++) {
+        for (var it = 0; it < thetas.length; it++) dot(ip * thetas.length + it, thetas[it], phis[ip]);
       }
     }
     var p = domeXY(state.theta, state.phi);
@@ -379,10 +498,15 @@
 
   function describe(terms) {
     var lines = [];
-    for (var k = 0; k < 4; k++) {
+    for (var k = 0; k < terms.gw.w.length; k++) {
       if (terms.gw.w[k] <= 0) continue;
-      var i = terms.gw.idx[k], it = i % thetas.length, ip = Math.floor(i / thetas.length);
-      lines.push('θ ' + thetas[it].toFixed(2) + '° φ ' + phis[ip].toFixed(1) + '°: ' + terms.gw.w[k].toFixed(3));
+      var i = terms.gw.idx[k], th, ph;
+      if (SC) {
+        th = SC.dirs_deg[i][0]; ph = SC.dirs_deg[i][1];
+      } else {
+        th = thetas[i % thetas.length]; ph = phis[Math.floor(i / thetas.length)];
+      }
+      lines.push('situation ' + i + ': θ ' + th.toFixed(2) + '° φ ' + ph.toFixed(1) + '°: ' + terms.gw.w[k].toFixed(3));
     }
     if (terms.gw.pole > 0) lines.push('pole plane (mean of ring 0): ' + terms.gw.pole.toFixed(3));
     return lines.join('\n');
@@ -447,7 +571,7 @@
   } else {
     setLight(30.0, 0.0);
   }
-  setStatus('Viewer ready: ' + (thetas.length * phis.length) + ' situations, ' + W + ' × ' + H +
+  setStatus('Viewer ready: ' + M.situations + (SC ? ' situations (scattered, triangulated), ' : ' situations, ') + W + ' × ' + H +
     ' px per panel. Sample panel: warped into the golden frame and divided by its gain; checkered: outside the sample.');
 
   // ---------------------------------------------------------------------
@@ -459,7 +583,7 @@
     // What the shader computes for the golden panel at pixel (x, y).
     var vis = horizonVisibility(state.theta, M.horizon_fade_deg);
     var acc = [0, 0, 0, 0];
-    for (var k = 0; k < 5; k++) {
+    for (var k = 0; k < terms.w.length; k++) {
       var w = terms.w[k];
       if (w <= 0) continue;
       for (var c = 0; c < CH; c++) {
@@ -480,6 +604,7 @@
 
   function runSelftest() {
     var out = { ok: false, webgl2: true, width: canvas.width, height: canvas.height };
+    if (SC) return runSelftestScattered(out);
     var T = thetas, P = phis, nT = T.length, nP = P.length;
     var ths = [-30, -0.0, 0, 1e-9, T[0] / 2, T[0], nT > 1 ? (T[0] + T[1]) / 2 : T[0] + 1,
       T[nT - 1], T[nT - 1] + 1, 89.99, 90, 95, 135, 180, 181, 270, 400, -400];
@@ -494,7 +619,45 @@
       var g = gridWeights(T, P, c[0], c[1]);
       return [c[0], c[1]].concat(g.idx, g.w, [g.pole]);
     });
+    var lightA = [Math.min(30, T[nT - 1]), P[0]];
+    var lightB = [T[nT - 1] > 60 ? 70 : T[nT - 1], P[0] + 180];
+    renderChecks(out, lightA, lightB);
+  }
 
+  // Scattered tables: weights at every situation, half-way between pairs of
+  // them, near the zenith, at and below the horizon, and at random lights,
+  // as [θ, φ, situation, weight, situation, weight, ...].
+  function runSelftestScattered(out) {
+    var dirs = SC.dirs_deg, n = dirs.length, cases = [];
+    dirs.forEach(function (d) { cases.push([d[0], d[1]]); cases.push([d[0] + 1e-9, d[1]]); });
+    for (var i = 0; i + 1 < n; i++) cases.push([(dirs[i][0] + dirs[i + 1][0]) / 2, (dirs[i][1] + dirs[i + 1][1]) / 2]);
+    [0, 1e-9, 0.5, 5, 60, 89.99, 90, 95, 135, 180, -30, 400].forEach(function (t) {
+      [-45, 0, 90, 180, 270, 359.9999, 725.5].forEach(function (p) { cases.push([t, p]); });
+    });
+    var seed = 12345;
+    var rnd = function () { seed = (seed * 1103515245 + 12345) % 2147483648; return seed / 2147483648; };
+    for (var r = 0; r < 200; r++) cases.push([-10 + 110 * rnd(), -20 + 400 * rnd()]);
+    out.scattered = true;
+    out.weights_scattered = cases.map(function (c) {
+      var sw = scatteredWeights(SC, c[0], c[1]), row = [c[0], c[1]];
+      for (var k = 0; k < sw.idx.length; k++) row.push(sw.idx[k], sw.w[k]);
+      return row;
+    });
+    // Lights A and B: the situation nearest θ 30° (or the first), and the
+    // one farthest from it on the dome.
+    var a = 0, b = 0, bestA = Infinity, bestB = -1;
+    dirs.forEach(function (d, i) { var e = Math.abs(d[0] - 30); if (e < bestA) { bestA = e; a = i; } });
+    var pa = project(dirFromAngles(dirs[a][0], dirs[a][1]));
+    dirs.forEach(function (d, i) {
+      var p = project(dirFromAngles(d[0], d[1])), e = Math.hypot(p[0] - pa[0], p[1] - pa[1]);
+      if (e > bestB) { bestB = e; b = i; }
+    });
+    renderChecks(out, [dirs[a][0], dirs[a][1]], [dirs[b][0], dirs[b][1]]);
+  }
+
+  // Draws lights A and B, compares the golden panel with the CPU
+  // transcription and counts the pixels that changed; writes the result.
+  function renderChecks(out, lightA, lightB) {
     var read = function () {
       var px = new Uint8Array(canvas.width * canvas.height * 4);
       gl.readPixels(0, 0, canvas.width, canvas.height, gl.RGBA, gl.UNSIGNED_BYTE, px);
@@ -510,8 +673,6 @@
       }
       return sum / n;
     };
-    var lightA = [Math.min(30, T[nT - 1]), P[0]];
-    var lightB = [T[nT - 1] > 60 ? 70 : T[nT - 1], P[0] + 180];
     setLight(lightA[0], lightA[1]);
     var a = read();
     var termsA = lightTerms(state.theta, state.phi);

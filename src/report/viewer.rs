@@ -34,7 +34,7 @@ use crate::abtf::AbtfReader;
 use crate::golden::GoldenModel;
 use crate::image_buf::ImageF32;
 use crate::inspect::{Rigid, warp_rigid_into};
-use crate::lighting::Grid;
+use crate::lighting::{Grid, Interpolation};
 use crate::profile::Resample;
 use rayon::prelude::*;
 use std::path::Path;
@@ -94,6 +94,48 @@ pub struct ViewerData {
     /// The sample is looked up at golden φ plus this (−`azimuth_compensation_deg`
     /// of the comparison, so the viewer shows the sample as compare judged it).
     pub sample_phi_offset_deg: f64,
+    /// A scattered (dome, `.lp`) table: its triangulation, which `viewer.js`
+    /// interpolates over as `lighting::Triangulation::weights_at` does
+    /// (`thetas_deg` and `phis_deg` are then empty). `None` for a grid.
+    pub scattered: Option<ScatteredMeta>,
+}
+
+/// What `viewer.js` needs to interpolate a scattered table: a transcription
+/// of [`crate::lighting::Triangulation`] (projected vertices, the situations
+/// each vertex stands for, triangles, hull edges), and every situation's
+/// direction for the dome display.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScatteredMeta {
+    /// Projected position of each vertex on the unit disk.
+    pub verts: Vec<[f64; 2]>,
+    /// Per vertex, the situations it stands for (near-duplicates merged).
+    pub members: Vec<Vec<u32>>,
+    /// Vertex indices, counter-clockwise.
+    pub tris: Vec<[u32; 3]>,
+    /// The boundary: hull edges (or the chain of collinear vertices).
+    pub hull: Vec<[u32; 2]>,
+    /// (θ, φ) in degrees of each situation.
+    pub dirs_deg: Vec<[f64; 2]>,
+}
+
+impl ScatteredMeta {
+    /// The transcription of `table`'s triangulation; `None` for a grid or an
+    /// empty table.
+    pub fn of(table: &crate::lighting::SituationTable) -> Option<Self> {
+        let t = table.triangulation()?;
+        let nv = t.vertex_count();
+        Some(Self {
+            verts: (0..nv).filter_map(|v| t.vertex(v)).collect(),
+            members: (0..nv).map(|v| t.members(v).to_vec()).collect(),
+            tris: t.triangles().to_vec(),
+            hull: t.hull().to_vec(),
+            dirs_deg: table
+                .situations()
+                .iter()
+                .map(|s| [s.theta_deg, s.phi_deg])
+                .collect(),
+        })
+    }
 }
 
 fn data_err(path: &Path, message: impl std::fmt::Display) -> ReportError {
@@ -274,11 +316,17 @@ impl ViewerData {
     ) -> Result<Self, ReportError> {
         let gh = golden.header();
         let gpath = golden.dir().join("mean.abtf");
-        let Some(grid) = gh.situations.grid().cloned() else {
-            return Err(data_err(
-                &gpath,
-                "the viewer needs a θ × φ grid of situations; this table is scattered",
-            ));
+        // A grid is interpolated with `Grid::weights` (and its pole plane), a
+        // scattered table over its triangulation; the page transcribes both.
+        let (grid, scattered) = match gh.situations.interpolation() {
+            Some(Interpolation::Grid(g)) => (Some(g.clone()), None),
+            Some(Interpolation::Scattered(_)) => {
+                let Some(meta) = ScatteredMeta::of(&gh.situations) else {
+                    return Err(data_err(&gpath, "the situation table has no triangulation"));
+                };
+                (None, Some(meta))
+            }
+            None => return Err(data_err(&gpath, "the situation table is empty")),
         };
         let sh = sample.header();
         if (sh.width, sh.height, sh.channels) != (gh.width, gh.height, gh.channels)
@@ -352,8 +400,14 @@ impl ViewerData {
             .collect::<Result<_, _>>()?;
 
         // The pole plane: mean of ring 0 (every φ at the first θ), as
-        // `GridWeights::pole` defines it.
-        let ring0: Vec<usize> = (0..grid.n_phi()).map(|ip| grid.index(0, ip)).collect();
+        // `GridWeights::pole` defines it. A scattered table never weights it
+        // (the triangulation is exact at its situations and takes the nearest
+        // hull point outside them); it holds the mean of all situations so
+        // that the layout stays the same.
+        let ring0: Vec<usize> = match &grid {
+            Some(grid) => (0..grid.n_phi()).map(|ip| grid.index(0, ip)).collect(),
+            None => (0..n).collect(),
+        };
         let mean_of = |pick: &dyn Fn(&Planes) -> &Vec<f32>| -> Vec<f32> {
             let len = pick(&planes[0]).len();
             let mut acc = vec![0f64; len];
@@ -415,8 +469,14 @@ impl ViewerData {
             channels: ch as u32,
             source_width: w,
             source_height: h,
-            thetas_deg: grid.thetas_deg.clone(),
-            phis_deg: grid.phis_deg.clone(),
+            thetas_deg: grid
+                .as_ref()
+                .map(|g| g.thetas_deg.clone())
+                .unwrap_or_default(),
+            phis_deg: grid
+                .as_ref()
+                .map(|g| g.phis_deg.clone())
+                .unwrap_or_default(),
             situations: n,
             tiles,
             layers,
@@ -427,6 +487,7 @@ impl ViewerData {
             sample: sample_packed,
             mask,
             sample_phi_offset_deg: 0.0,
+            scattered,
         })
     }
 
@@ -451,7 +512,7 @@ impl ViewerData {
         decode(bytes[i], scale[s])
     }
 
-    /// The grid of the embedded planes.
+    /// The grid of the embedded planes (empty for a scattered table).
     pub fn grid(&self) -> Grid {
         Grid {
             thetas_deg: self.thetas_deg.clone(),
@@ -483,6 +544,13 @@ impl ViewerData {
             "white": self.white,
             "horizon_fade_deg": crate::lighting::HORIZON_FADE_DEG,
             "sample_phi_offset_deg": self.sample_phi_offset_deg,
+            "scattered": self.scattered.as_ref().map(|t| serde_json::json!({
+                "verts": t.verts,
+                "members": t.members,
+                "tris": t.tris,
+                "hull": t.hull,
+                "dirs_deg": t.dirs_deg,
+            })),
         })
     }
 
@@ -653,6 +721,7 @@ mod tests {
             sample: vec![],
             mask: vec![],
             sample_phi_offset_deg: 0.0,
+            scattered: None,
         };
         for (s, plane) in planes.iter().enumerate() {
             for c in 0..3 {
