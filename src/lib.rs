@@ -15,6 +15,7 @@ pub mod eval;
 mod fsutil;
 pub mod golden;
 pub mod history;
+pub mod hsh;
 pub mod image_buf;
 pub mod inspect;
 pub mod lighting;

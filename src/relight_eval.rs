@@ -27,13 +27,17 @@
 //! for the virtual rig, whose ABTF values are reading / exposure), clamped
 //! to [0, 1] and encoded. The PTM is fitted twice: to the encoded values
 //! (what RTI tools do with photographs) and to the linear values (then
-//! encoded), reported as `ptm-srgb` and `ptm-linear`.
+//! encoded), reported as `ptm-srgb` and `ptm-linear`. Hemispherical
+//! harmonics ([`crate::hsh`], RTIViewer's `.rti` basis) of order 2 (4 terms)
+//! and 3 (9 terms) are fitted to the encoded values as well (`hsh2-srgb`,
+//! `hsh3-srgb`); order 3 needs 9 remaining lights.
 //!
 //! Times are per image: `fit_s` is the build (ABTF) or the least-squares fit
 //! (PTM), shared builds and fits divided by the number of images they
 //! serve; `relight_s` is the render or the polynomial evaluation.
 
 use crate::build::{BuildOptions, BuildPlan, build_abtf};
+use crate::hsh::HshFitter;
 use crate::image_buf::ImageF32;
 use crate::lighting::{Situation, SituationTable, rig_phi_deg};
 use crate::profile::Profile;
@@ -59,6 +63,8 @@ pub enum RelightEvalError {
     Render(#[from] crate::render::RenderError),
     #[error("{0}")]
     Ptm(#[from] crate::ptm::PtmError),
+    #[error("{0}")]
+    Hsh(#[from] crate::hsh::HshError),
     #[error("{0}")]
     Profile(#[from] crate::profile::ProfileError),
     #[error("{path}: {message}")]
@@ -342,6 +348,35 @@ fn ptm_predict(
     Ok([(p_srgb, fit_srgb, ev_srgb), (p_lin, fit_lin, ev_lin)])
 }
 
+/// HSH predictions at `light` of orders 2 and 3 fitted to display values
+/// (order 3 only when there are at least 9 lights): (method, prediction,
+/// fit seconds, evaluation seconds).
+fn hsh_predict(
+    planes: &[&[f32]],
+    dirs: &[glam::DVec3],
+    light: glam::DVec3,
+    scale: f64,
+) -> Result<Vec<(&'static str, Vec<f64>, f64, f64)>, RelightEvalError> {
+    let mut out = Vec::new();
+    for (order, name) in [(2, "hsh2-srgb"), (3, "hsh3-srgb")] {
+        if dirs.len() < crate::hsh::terms(order) {
+            continue;
+        }
+        let t = Instant::now();
+        let fitter = HshFitter::new(order, dirs)?;
+        let c = fitter.fit_planes(planes, |v| display(v, scale));
+        let fit_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let p: Vec<f64> = fitter
+            .eval(&c, light)
+            .into_iter()
+            .map(|x| x.clamp(0.0, 1.0))
+            .collect();
+        out.push((name, p, fit_s, t.elapsed().as_secs_f64()));
+    }
+    Ok(out)
+}
+
 fn read_mask(path: &Path, roi: [u32; 4]) -> Result<Vec<bool>, RelightEvalError> {
     let img = image::open(path)
         .map_err(|e| input(path, format!("cannot read mask: {e}")))?
@@ -488,6 +523,9 @@ pub fn leave_one_out(
             fl,
             el,
         ));
+        for (method, p, fs, es) in hsh_predict(&planes, &dirs, s.dir, 1.0)? {
+            rows.push(row(method, &pick(&p, geom.channels as usize, ch), fs, es));
+        }
     }
     Ok(rows)
 }
@@ -574,6 +612,14 @@ pub fn virtual_grid(
     let t = Instant::now();
     let c_lin = fitter.fit_planes(&refs, |v| f64::from(v) * scale);
     let fit_lin = t.elapsed().as_secs_f64() / n_rows as f64;
+    // HSH of orders 2 and 3, fitted once to the scanned planes.
+    let mut hsh = Vec::new();
+    for (order, method) in [(2, "hsh2-srgb"), (3, "hsh3-srgb")] {
+        let t = Instant::now();
+        let fitter = HshFitter::new(order, &dirs)?;
+        let c = fitter.fit_planes(&refs, |v| display(v, scale));
+        hsh.push((method, fitter, c, t.elapsed().as_secs_f64() / n_rows as f64));
+    }
     let name = format!("virtual {} (grid)", profile.name);
     let mut rows = Vec::new();
     for (il, &theta) in mid_th.iter().enumerate() {
@@ -625,6 +671,16 @@ pub fn virtual_grid(
             let el = t.elapsed().as_secs_f64();
             rows.push(row("ptm-srgb", &pick(&ps, ch_all, ch), fit_srgb, es));
             rows.push(row("ptm-linear", &pick(&pl, ch_all, ch), fit_lin, el));
+            for (method, fitter, c, fit_s) in &hsh {
+                let t = Instant::now();
+                let p: Vec<f64> = fitter
+                    .eval(c, l)
+                    .into_iter()
+                    .map(|x| x.clamp(0.0, 1.0))
+                    .collect();
+                let es = t.elapsed().as_secs_f64();
+                rows.push(row(method, &pick(&p, ch_all, ch), *fit_s, es));
+            }
         }
     }
     Ok(rows)
@@ -873,7 +929,7 @@ mod tests {
         std::fs::create_dir_all(&work).expect("mkdir");
         let mut r = Renderer::cpu();
         let rows = leave_one_out(&cap, None, &mut r, &work).expect("leave one out");
-        assert_eq!(rows.len(), 30, "10 images × 3 methods");
+        assert_eq!(rows.len(), 50, "10 images × 5 methods");
         for row in &rows {
             assert!(row.psnr_db.is_finite() && row.psnr_db > 20.0, "{row:?}");
             assert!(row.fit_s >= 0.0 && row.relight_s >= 0.0);
@@ -910,8 +966,8 @@ mod tests {
         let rows = virtual_grid(&profile, 3, &mut r, dir.path()).expect("virtual grid");
         assert_eq!(
             rows.len(),
-            3 * 4 * 3,
-            "3 θ × 4 rotary in-between × 3 methods"
+            3 * 4 * 5,
+            "3 θ × 4 rotary in-between × 5 methods"
         );
         for row in &rows {
             assert!(row.psnr_db.is_finite(), "{row:?}");
