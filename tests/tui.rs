@@ -769,6 +769,36 @@ fn jobs_build_golden_from_capture_folders() {
     jobs.shutdown();
 }
 
+/// A station profile `rig-a`: quick with a `[rig.command]` driving the fake
+/// rig (`tests/tools/fake-rig.sh`), whose captures are the frames of the
+/// capture folder `source`.
+fn write_fake_rig_profile(paths: &StationPaths, dir: &Path, source: &Path) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/tools/fake-rig.sh");
+    let state = dir.join("rig-state");
+    std::fs::create_dir_all(&state).unwrap();
+    let pre = format!(
+        "\"env\", \"FAKE_RIG_DIR={}\", \"FAKE_RIG_SOURCE={}\", \"FAKE_RIG_LEDS=10\", \"sh\", {:?}",
+        state.display(),
+        source.display(),
+        script.display().to_string()
+    );
+    let quick =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("profiles/quick.toml"))
+            .unwrap();
+    std::fs::create_dir_all(&paths.profiles_dir).unwrap();
+    std::fs::write(
+        paths.profiles_dir.join("rig-a.toml"),
+        format!(
+            "{quick}\n[rig.command]\ntimeout_s = 30.0\nretries = 0\n\
+             setup = [{pre}, \"setup\"]\n\
+             select_led = [{pre}, \"led\", \"{{led}}\"]\n\
+             rotate = [{pre}, \"rotate\", \"{{rotary}}\", \"{{rotary_deg}}\"]\n\
+             capture = [{pre}, \"capture\", \"{{out}}\"]\n"
+        ),
+    )
+    .unwrap();
+}
+
 #[test]
 fn jobs_inspect_a_part_on_the_command_rig() {
     use crossterm::event::KeyCode;
@@ -793,31 +823,7 @@ fn jobs_inspect_a_part_on_the_command_rig() {
     for (k, part) in ["G-A", "G-B"].iter().enumerate() {
         scan(part, 20 + k as u64, &paths.golden_inbox.join(part));
     }
-    // A station profile: quick with a [rig.command] driving the fake rig.
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/tools/fake-rig.sh");
-    let state = dir.path().join("rig-state");
-    std::fs::create_dir_all(&state).unwrap();
-    let pre = format!(
-        "\"env\", \"FAKE_RIG_DIR={}\", \"FAKE_RIG_SOURCE={}\", \"FAKE_RIG_LEDS=10\", \"sh\", {:?}",
-        state.display(),
-        source.display(),
-        script.display().to_string()
-    );
-    let quick =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("profiles/quick.toml"))
-            .unwrap();
-    std::fs::create_dir_all(&paths.profiles_dir).unwrap();
-    std::fs::write(
-        paths.profiles_dir.join("rig-a.toml"),
-        format!(
-            "{quick}\n[rig.command]\ntimeout_s = 30.0\nretries = 0\n\
-             setup = [{pre}, \"setup\"]\n\
-             select_led = [{pre}, \"led\", \"{{led}}\"]\n\
-             rotate = [{pre}, \"rotate\", \"{{rotary}}\", \"{{rotary_deg}}\"]\n\
-             capture = [{pre}, \"capture\", \"{{out}}\"]\n"
-        ),
-    )
-    .unwrap();
+    write_fake_rig_profile(&paths, dir.path(), &source);
     let mut jobs = Jobs::new(paths.clone());
     let mut app = App::new(paths.clone());
     app.profiles = abtf_inspect::tui::app::StationProfile::discover(&paths.profiles_dir);
@@ -911,4 +917,99 @@ fn cancelled_scan_leaves_no_file() {
         // All 80 frames may already have been in flight on a fast machine.
         Ok(_) => assert!(out.is_file()),
     }
+}
+
+#[test]
+fn jobs_capture_good_parts_on_the_command_rig_then_build_from_them() {
+    // The hardware-rig golden flow: place a good part, C, swap, C, then B.
+    use crossterm::event::KeyCode;
+    let dir = tempfile::tempdir().unwrap();
+    let paths = StationPaths::new(dir.path().join("reports"));
+    let source = dir.path().join("source");
+    let out = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
+        .args([
+            "scan",
+            "--profile",
+            "quick",
+            "--part",
+            "SRC-1",
+            "--seed",
+            "4",
+        ])
+        .arg("--keep-captures")
+        .arg(&source)
+        .arg("--out")
+        .arg(dir.path().join("SRC-1.abtf"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "scan --keep-captures: {out:?}");
+    write_fake_rig_profile(&paths, dir.path(), &source);
+    let mut jobs = Jobs::new(paths.clone());
+    let mut app = App::new(paths.clone());
+    app.profiles = abtf_inspect::tui::app::StationProfile::discover(&paths.profiles_dir);
+    app.profile = app.profiles.iter().position(|p| p.name == "rig-a").unwrap();
+    update(&mut app, key(KeyCode::F(4)));
+    // C needs the hardware rig.
+    app.status = None;
+    assert!(update(&mut app, key(KeyCode::Char('c'))).is_empty());
+    assert!(
+        app.status
+            .as_ref()
+            .is_some_and(|(_, m)| m.contains("hardware rig")),
+        "{:?}",
+        app.status
+    );
+    update(&mut app, key(KeyCode::Esc));
+    update(&mut app, key(KeyCode::F(8)));
+    update(&mut app, key(KeyCode::F(8)));
+    assert_eq!(app.rig, abtf_inspect::tui::app::Rig::Command);
+    update(&mut app, key(KeyCode::F(4)));
+    for k in 1..=2 {
+        app.status = None;
+        let cmds = update(&mut app, key(KeyCode::Char('c')));
+        assert_eq!(cmds.len(), 1, "C starts a capture");
+        pump(
+            &mut app,
+            &mut jobs,
+            cmds,
+            |a| a.golden.job.is_none() && a.status.is_some(),
+            "a good part's capture",
+        );
+        let (_, msg) = app.status.clone().unwrap();
+        assert!(
+            msg.contains(&format!("GOOD-00{k} captured ({k} in")),
+            "capture {k}: {msg}"
+        );
+        assert!(
+            paths
+                .golden_inbox
+                .join(format!("GOOD-00{k}/capture.csv"))
+                .is_file()
+        );
+    }
+    // No partial folder is left, and B builds from the two captured parts.
+    let leftovers: Vec<_> = std::fs::read_dir(&paths.golden_inbox)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    app.status = None;
+    let cmds = update(&mut app, key(KeyCode::Char('b')));
+    pump(
+        &mut app,
+        &mut jobs,
+        cmds,
+        |a| {
+            a.golden.job.is_none()
+                && (a.golden.summary.is_some()
+                    || a.status
+                        .as_ref()
+                        .is_some_and(|(_, m)| m.contains("not built")))
+        },
+        "the golden build",
+    );
+    let g = app.golden.summary.as_ref().expect("golden model");
+    assert_eq!(g.parts, 2, "{:?}", app.status);
+    assert_eq!(g.part_ids, ["GOOD-001", "GOOD-002"], "{:?}", app.status);
 }

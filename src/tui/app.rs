@@ -461,6 +461,12 @@ pub enum Command {
         golden_dir: PathBuf,
         scans: Vec<PathBuf>,
     },
+    /// Capture the good part now on the hardware rig into
+    /// [`StationPaths::golden_inbox`] (the next free `GOOD-NNN`), so that a
+    /// golden model can be built from parts swapped in one after another.
+    CaptureGoldenPart {
+        profile: String,
+    },
     LoadGolden(PathBuf),
     LoadHistory,
     Quit,
@@ -871,6 +877,27 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 golden_dir: app.golden_dir(),
                 parts: GOLDEN_BUILD_PARTS,
                 rig: app.rig,
+            }]
+        }
+        KeyCode::Char('c') | KeyCode::Char('C') => {
+            if app.busy() {
+                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
+                return vec![];
+            }
+            if app.rig != Rig::Command {
+                app.set_status(
+                    Level::Warn,
+                    "C captures good parts on the hardware rig: press F8 until the rig is \"hardware\"",
+                );
+                return vec![];
+            }
+            app.golden.job = Some(GoldenJob {
+                label: "capturing a good part on the hardware rig".into(),
+                done: 0,
+                total: 0,
+            });
+            vec![Command::CaptureGoldenPart {
+                profile: app.profile_spec(),
             }]
         }
         KeyCode::Char('e') | KeyCode::Char('E') => {

@@ -143,6 +143,16 @@ impl Jobs {
                     let _ = tx.send(msg);
                 });
             }
+            Command::CaptureGoldenPart { profile } => {
+                let cancel = self.fresh_cancel();
+                self.spawn("tui-golden", JobMsg::GoldenFailed, move || {
+                    let msg = match capture_golden_part(&paths, &profile, &cancel, &tx) {
+                        Ok(m) => JobMsg::GoldenDone(m),
+                        Err(e) => JobMsg::GoldenFailed(e),
+                    };
+                    let _ = tx.send(msg);
+                });
+            }
             Command::LoadGolden(dir) => self.spawn(
                 "tui-golden-info",
                 |m| JobMsg::GoldenInfo(Err(m)),
@@ -739,6 +749,12 @@ pub fn golden_capture_folders(inbox: &Path) -> Result<Vec<(String, PathBuf)>, St
         .filter_map(|e| e.ok())
         .map(|e| e.path())
         .filter(|p| p.is_dir())
+        // `.partial-*`: a good part still being captured, or one whose
+        // capture failed (kept for a look, never built from).
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| !n.to_string_lossy().starts_with('.'))
+        })
         .filter(|p| {
             p.join("capture.csv").is_file()
                 || std::fs::read_dir(p).is_ok_and(|rd| {
@@ -756,6 +772,79 @@ pub fn golden_capture_folders(inbox: &Path) -> Result<Vec<(String, PathBuf)>, St
         ));
     }
     Ok(found)
+}
+
+/// Capture the good part now on the hardware rig into the golden inbox as
+/// the next free `GOOD-NNN`: into `.partial-GOOD-NNN` first, renamed when
+/// complete, so that **B** never builds from a half-captured part. Cancel
+/// removes the partial folder; a rig failure keeps it (hidden from **B**)
+/// and names it.
+fn capture_golden_part(
+    paths: &StationPaths,
+    profile: &str,
+    cancel: &Arc<AtomicBool>,
+    tx: &Sender<JobMsg>,
+) -> Result<String, String> {
+    use crate::rig::scan::{CommandScan, ScanError, ScanEvent};
+    let profile = Profile::resolve(profile).map_err(|e| format!("profile {profile}: {e}"))?;
+    let inbox = &paths.golden_inbox;
+    std::fs::create_dir_all(inbox)
+        .map_err(|e| format!("cannot create {}: {e}", inbox.display()))?;
+    let Some(name) = (1..100_000)
+        .map(|k| format!("GOOD-{k:03}"))
+        .find(|n| !inbox.join(n).exists() && !inbox.join(format!(".partial-{n}")).exists())
+    else {
+        return Err(format!("no free part name left in {}", inbox.display()));
+    };
+    let partial = inbox.join(format!(".partial-{name}"));
+    let label = format!("capturing good part {name} on the hardware rig");
+    let scan = CommandScan {
+        profile: &profile,
+        part_id: &name,
+        capture_dir: &partial,
+        resume: false,
+    };
+    let mut progress = |e: &ScanEvent| {
+        let (done, total) = match e {
+            ScanEvent::Opened { done, total, .. } | ScanEvent::Captured { done, total, .. } => {
+                (*done, *total)
+            }
+            ScanEvent::Notice(_) => return,
+        };
+        let _ = tx.send(JobMsg::GoldenProgress(GoldenJob {
+            label: label.clone(),
+            done,
+            total,
+        }));
+    };
+    match scan.capture(&mut progress, cancel) {
+        Ok(_) => {}
+        Err(ScanError::Cancelled { .. }) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            return Err(format!(
+                "capture of good part {name} cancelled; nothing was added to the inbox"
+            ));
+        }
+        Err(e) => {
+            return Err(format!(
+                "good part {name} not captured: {e} (what was captured is in {})",
+                partial.display()
+            ));
+        }
+    }
+    let dest = inbox.join(&name);
+    std::fs::rename(&partial, &dest).map_err(|e| {
+        format!(
+            "good part {name} captured in {} but not moved to {}: {e}",
+            partial.display(),
+            dest.display()
+        )
+    })?;
+    let n = golden_capture_folders(inbox).map_or(0, |f| f.len());
+    Ok(format!(
+        "good part {name} captured ({n} in {}): swap in the next good part and press C, or B to build the model from them",
+        inbox.display()
+    ))
 }
 
 /// Scan good parts (on the virtual rig, or from the golden inbox's capture

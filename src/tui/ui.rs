@@ -475,6 +475,15 @@ fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
             ),
         }),
     ]));
+    if app.rig == super::app::Rig::Command {
+        lines.push(Line::from(vec![
+            Span::styled(" C ", key_style()),
+            Span::raw(format!(
+                " capture the good part on the rig into {} (then swap in the next and press C again)",
+                app.paths.golden_inbox.display()
+            )),
+        ]));
+    }
     lines.push(Line::from(vec![
         Span::styled(" E ", key_style()),
         Span::raw(format!(
@@ -642,13 +651,19 @@ pub fn help_keys(app: &App) -> Vec<(&'static str, &'static str)> {
                 ("^C", "quit"),
             ],
         },
-        Screen::Golden => vec![
-            ("B", "build"),
-            ("E", "extend"),
-            ("Esc", "back/cancel"),
-            ("F5", "history"),
-            ("^C", "quit"),
-        ],
+        Screen::Golden => {
+            let mut keys = vec![("B", "build")];
+            if app.rig == super::app::Rig::Command {
+                keys.push(("C", "capture good part"));
+            }
+            keys.extend([
+                ("E", "extend"),
+                ("Esc", "back/cancel"),
+                ("F5", "history"),
+                ("^C", "quit"),
+            ]);
+            keys
+        }
         Screen::History => vec![
             ("type", "filter"),
             ("↑↓", "select"),
