@@ -26,14 +26,30 @@
 //! divided by the smallest intensity × exposure of the capture, maps to the
 //! integer maximum (255 or 65535): no in-range reading ever clips. (Float
 //! frames above 1.0 would clip in integer files; store f16/f32 for those.)
+//!
+//! Range of f16: it stores values up to 65504 and nothing above (the writer
+//! clamps). A full-scale reading of the most amplified plane is `max_gain`
+//! = 1 / (intensity × exposure), above 65504 for exposures below about
+//! 15 µs. Such a build is refused before any frame is read
+//! ([`BuildError::SampleRange`]): a clipped highlight stored as 65504 would
+//! be 27 % low (at 10 µs), and inspection cannot tell it from a real value,
+//! so a bright defect on it would read as no deviation. u16 (scaled to full
+//! scale) or f32 hold such captures; so does a longer exposure. With the
+//! refusal, a full-scale reading never clips in any sample type, and
+//! `compare`'s saturation limit (`saturation_level` × gain ≤ 65504) lies at
+//! or below any clipped f16 value. What can still clip is a float frame
+//! above full scale (or below 0 in integer files): those samples are
+//! counted per build ([`BuildReport::clipped_samples`], and
+//! [`BuildReport::warning`] for the command line), never silent.
 
-use crate::abtf::{AbtfError, AbtfHeader, AbtfWriter, Metadata, SampleType};
+use crate::abtf::{AbtfError, AbtfHeader, AbtfWriter, F16_MAX, Metadata, SampleType};
 use crate::lighting::{Situation, SituationTable, rig_phi_deg};
 use crate::resample::{BackRotation, Resample, ResampleError, back_rotate};
 use crate::rig::{FrameLight, FrameSource, RigError};
 use glam::DVec3;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
 /// Two situations closer than this (degrees, or unit-vector components) are one.
@@ -75,6 +91,35 @@ pub struct BuildReport {
     pub bytes: u64,
     /// Wall time of the whole build.
     pub seconds: f64,
+    /// Finite samples outside the range of the sample type, stored clamped
+    /// (f16: |v| > 65504; u8/u16: below 0 or above full scale, i.e. float
+    /// frames outside [0, 1]); see the module docs.
+    pub clipped_samples: u64,
+    /// Planes holding at least one clipped sample.
+    pub clipped_planes: usize,
+    /// Non-finite samples the writer replaced (NaN → 0, ±∞ → ±max).
+    pub nonfinite_samples: u64,
+}
+
+impl BuildReport {
+    /// A one-line warning when samples were clipped or replaced, else
+    /// `None`.
+    pub fn warning(&self) -> Option<String> {
+        let mut parts = Vec::new();
+        if self.clipped_samples > 0 {
+            parts.push(format!(
+                "{} samples in {} of {} situations lie outside the range of the sample type and were stored clipped (inspection cannot tell them from real values; store f32, or check the capture for values above full scale)",
+                self.clipped_samples, self.clipped_planes, self.situations
+            ));
+        }
+        if self.nonfinite_samples > 0 {
+            parts.push(format!(
+                "{} non-finite samples (NaN or infinity) were stored as 0 or the largest value",
+                self.nonfinite_samples
+            ));
+        }
+        (!parts.is_empty()).then(|| format!("{}: {}", self.path.display(), parts.join("; ")))
+    }
 }
 
 /// Why a build failed; names the frame at fault where there is one.
@@ -117,6 +162,15 @@ pub enum BuildError {
     },
     #[error("invalid capture: {0}")]
     Invalid(String),
+    #[error(
+        "{sample_type} cannot store this capture: a full-scale reading of frame {label} is {max_value} (1 / (intensity x exposure)), above the largest {sample_type} value {limit}; store u16 or f32, or lengthen the exposure"
+    )]
+    SampleRange {
+        label: String,
+        sample_type: &'static str,
+        max_value: f64,
+        limit: f64,
+    },
 }
 
 /// Which frame makes each plane and how: everything about a build that
@@ -245,6 +299,41 @@ impl BuildPlan {
 
     pub fn is_empty(&self) -> bool {
         self.frame_of_plane.is_empty()
+    }
+
+    /// Refuse `sample_type` when it cannot hold a full-scale reading of
+    /// every plane (f16 above 65504; see the module docs). The error names
+    /// the most amplified frame.
+    pub fn check_sample_type(
+        &self,
+        source: &dyn FrameSource,
+        sample_type: SampleType,
+    ) -> Result<(), BuildError> {
+        let limit = match sample_type {
+            SampleType::F16 => f64::from(F16_MAX),
+            // Integer types are scaled to max_gain; f32 holds any gain.
+            SampleType::U8 | SampleType::U16 | SampleType::F32 => return Ok(()),
+        };
+        if self.max_gain <= limit {
+            return Ok(());
+        }
+        let plane = (0..self.len())
+            .max_by(|&a, &b| {
+                let g = |p: usize| self.gains[p].iter().copied().fold(0f32, f32::max);
+                g(a).total_cmp(&g(b))
+            })
+            .unwrap_or(0);
+        let label = self
+            .frame_of_plane
+            .get(plane)
+            .and_then(|&f| source.frames().get(f))
+            .map_or_else(|| format!("of plane {plane}"), |f| f.label.clone());
+        Err(BuildError::SampleRange {
+            label,
+            sample_type: sample_type.name(),
+            max_value: self.max_gain,
+            limit,
+        })
     }
 
     /// `value_scale` of the header for `sample_type` (see module docs).
@@ -387,6 +476,7 @@ pub fn build_abtf(
     let start = Instant::now();
     let geom = source.geometry();
     let plan = BuildPlan::new(source)?;
+    plan.check_sample_type(source, opts.sample_type)?;
     let value_scale = plan.value_scale(opts.sample_type);
     let [_, _, width, height] = geom.roi_px;
 
@@ -429,10 +519,17 @@ pub fn build_abtf(
         .map(|g| (g.thetas_deg.len(), g.phis_deg.len()));
     let writer = AbtfWriter::create(out, header)?;
     let plane_len = width as usize * height as usize * geom.channels as usize;
+    let clipped_samples = AtomicU64::new(0);
+    let clipped_planes = AtomicUsize::new(0);
     (0..plan.len()).into_par_iter().try_for_each_init(
         || vec![0.0f32; plane_len],
         |buf, plane| {
             plan.render_plane(source, plane, opts.resample, buf)?;
+            let clipped = count_clipped(buf, opts.sample_type, value_scale);
+            if clipped > 0 {
+                clipped_samples.fetch_add(clipped, Ordering::Relaxed);
+                clipped_planes.fetch_add(1, Ordering::Relaxed);
+            }
             writer
                 .write_plane(plane, buf)
                 .map_err(|e| BuildError::Write {
@@ -441,6 +538,7 @@ pub fn build_abtf(
                 })
         },
     )?;
+    let nonfinite_samples = writer.nonfinite_replaced();
     writer.finish()?;
     let bytes = std::fs::metadata(out)
         .map_err(|e| BuildError::Io {
@@ -457,7 +555,34 @@ pub fn build_abtf(
         grid,
         bytes,
         seconds: start.elapsed().as_secs_f64(),
+        clipped_samples: clipped_samples.into_inner(),
+        clipped_planes: clipped_planes.into_inner(),
+        nonfinite_samples,
     })
+}
+
+/// Finite samples of `plane` that `sample_type` stores clamped: f16 above
+/// ±65504; u8/u16 where `round(v / value_scale)` leaves [0, max] (the
+/// writer's own arithmetic). Non-finite values are the writer's to count.
+fn count_clipped(plane: &[f32], sample_type: SampleType, value_scale: f32) -> u64 {
+    let int_max = match sample_type {
+        SampleType::F32 => return 0,
+        SampleType::F16 => {
+            return plane
+                .iter()
+                .filter(|v| v.is_finite() && v.abs() > F16_MAX)
+                .count() as u64;
+        }
+        SampleType::U8 => 255.0,
+        SampleType::U16 => 65535.0,
+    };
+    plane
+        .iter()
+        .filter(|v| {
+            let q = (**v / value_scale).round();
+            v.is_finite() && !(0.0..=int_max).contains(&q)
+        })
+        .count() as u64
 }
 
 #[cfg(test)]
@@ -466,10 +591,12 @@ mod tests {
     use crate::image_buf::ImageF32;
     use crate::rig::{CaptureGeometry, FrameInfo};
 
-    /// Frames of constant value 0.5, described by `lights`.
+    /// Frames of constant value `value` (0.5 unless set), described by
+    /// `lights`.
     struct Const {
         geom: CaptureGeometry,
         frames: Vec<FrameInfo>,
+        value: f32,
     }
 
     impl Const {
@@ -494,6 +621,7 @@ mod tests {
                         exposure_s: None,
                     })
                     .collect(),
+                value: 0.5,
             }
         }
     }
@@ -507,7 +635,7 @@ mod tests {
         }
         fn load(&self, _: usize) -> Result<ImageF32, RigError> {
             let mut img = ImageF32::new(8, 6, 3);
-            img.data.fill(0.5);
+            img.data.fill(self.value);
             Ok(img)
         }
         fn describe(&self) -> String {
@@ -625,5 +753,97 @@ mod tests {
             BuildPlan::new(&src),
             Err(BuildError::BadFrame { .. })
         ));
+    }
+
+    #[test]
+    fn f16_is_refused_when_a_full_scale_reading_exceeds_its_range() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut src = Const::new(vec![rig(20.0, 0.0), rig(40.0, 0.0)], 0.0);
+        // 10 µs: a full-scale reading is 1e5 > 65504.
+        src.frames[1].exposure_s = Some(1e-5);
+        let out = dir.path().join("a.abtf");
+        let opts = |sample_type| BuildOptions {
+            sample_type,
+            ..BuildOptions::default()
+        };
+        match build_abtf(&src, &opts(SampleType::F16), &out) {
+            Err(e @ BuildError::SampleRange { .. }) => {
+                let msg = e.to_string();
+                assert!(
+                    msg.contains("f1") && msg.contains("f16") && msg.contains("u16 or f32"),
+                    "{msg}"
+                );
+            }
+            other => panic!("f16 at 10 µs: expected a range error, got {other:?}"),
+        }
+        assert!(!out.exists(), "a refused build left {}", out.display());
+        for st in [SampleType::U8, SampleType::U16, SampleType::F32] {
+            let r = build_abtf(&src, &opts(st), &out).unwrap();
+            assert_eq!(r.clipped_samples, 0, "{}", st.name());
+            std::fs::remove_file(&out).unwrap();
+        }
+        // 20 µs: 5e4 fits f16.
+        src.frames[1].exposure_s = Some(2e-5);
+        let r = build_abtf(&src, &opts(SampleType::F16), &out).unwrap();
+        assert_eq!((r.clipped_samples, r.warning()), (0, None));
+    }
+
+    #[test]
+    fn samples_outside_the_type_range_are_counted_and_warned() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut src = Const::new(vec![rig(20.0, 0.0), rig(40.0, 0.0)], 0.0);
+        let samples = 2 * 6 * 4 * 3;
+        let build = |src: &Const, st: SampleType, name: &str| {
+            let opts = BuildOptions {
+                sample_type: st,
+                ..BuildOptions::default()
+            };
+            build_abtf(src, &opts, &dir.path().join(name)).unwrap()
+        };
+        // An HDR frame at twice full scale: u8/u16 (scaled to full scale)
+        // clip every sample, f16 and f32 hold it.
+        src.value = 2.0;
+        for (st, clipped) in [
+            (SampleType::U8, samples),
+            (SampleType::U16, samples),
+            (SampleType::F16, 0),
+            (SampleType::F32, 0),
+        ] {
+            let r = build(&src, st, &format!("hdr-{}.abtf", st.name()));
+            assert_eq!(r.clipped_samples, clipped, "{}", st.name());
+            assert_eq!(r.clipped_planes, if clipped > 0 { 2 } else { 0 });
+            assert_eq!(r.warning().is_some(), clipped > 0, "{}", st.name());
+        }
+        // Above the f16 range (with a gain of 1, which f16 accepts).
+        src.value = 7e4;
+        let r = build(&src, SampleType::F16, "big-f16.abtf");
+        assert_eq!(r.clipped_samples, samples);
+        let w = r.warning().unwrap();
+        assert!(
+            w.contains("2 of 2 situations") && w.contains("clipped"),
+            "{w}"
+        );
+        // Negative readings clip to 0 in integer files.
+        src.value = -0.5;
+        assert_eq!(
+            build(&src, SampleType::U8, "neg.abtf").clipped_samples,
+            samples
+        );
+        // Non-finite readings are the writer's count.
+        src.value = f32::NAN;
+        let r = build(&src, SampleType::F32, "nan.abtf");
+        assert_eq!((r.clipped_samples, r.nonfinite_samples), (0, samples));
+        assert!(r.warning().unwrap().contains("non-finite"));
+    }
+
+    #[test]
+    fn count_clipped_uses_the_writers_rounding() {
+        // u8 with scale 1/255: 255.4 rounds to 255 (kept), 255.5 to 256.
+        let scale = 1.0 / 255.0;
+        let v = [255.4 * scale, 255.5 * scale, -0.4 * scale, -0.6 * scale];
+        assert_eq!(count_clipped(&v, SampleType::U8, scale), 2);
+        let f = [F16_MAX, 65_505.0, -7e4, f32::INFINITY, f32::NAN, 1.0];
+        assert_eq!(count_clipped(&f, SampleType::F16, 1.0), 2);
+        assert_eq!(count_clipped(&f, SampleType::F32, 1.0), 0);
     }
 }

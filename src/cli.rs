@@ -147,6 +147,8 @@ enum Command {
     RelightEval(abtf_inspect::relight_eval::RelightEvalArgs),
     /// Export an ABTF as a PTM_1.2 file (RGB or LRGB) for RTI viewers.
     ExportPtm(abtf_inspect::ptm::ExportPtmArgs),
+    /// Export an ABTF as an HSH .rti file (hemispherical harmonics) for RTIViewer.
+    ExportRti(abtf_inspect::hsh::ExportRtiArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -359,6 +361,10 @@ fn run(cli: Cli) -> Result<Outcome> {
             abtf_inspect::ptm::run_cli(&args)?;
             Ok(Outcome::Ok)
         }
+        Command::ExportRti(args) => {
+            abtf_inspect::hsh::run_cli(&args)?;
+            Ok(Outcome::Ok)
+        }
     }
 }
 
@@ -512,6 +518,9 @@ fn print_build(r: &BuildReport) {
         r.bytes as f64 / (1024.0 * 1024.0),
         r.seconds
     );
+    if let Some(w) = r.warning() {
+        eprintln!("warning: {w}");
+    }
 }
 
 /// Compare one part and print the verdict and its defects.

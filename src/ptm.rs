@@ -534,21 +534,7 @@ pub fn fit_abtf(path: &Path, opts: &ExportOptions) -> Result<Export, PtmError> {
     let exposure = match opts.exposure {
         Some(e) if e.is_finite() && e > 0.0 => e,
         Some(e) => return Err(input(format!("exposure {e}: must be finite and > 0"))),
-        None => {
-            let mut s: Vec<f32> = planes
-                .iter()
-                .flat_map(|p| p.iter().step_by(7).copied())
-                .filter(|v| v.is_finite())
-                .collect();
-            if s.is_empty() {
-                1.0
-            } else {
-                let k = (s.len() * 999 / 1000).min(s.len() - 1);
-                s.select_nth_unstable_by(k, f32::total_cmp);
-                let p = f64::from(s[k]);
-                if p > 1.0 { 1.0 / p } else { 1.0 }
-            }
-        }
+        None => auto_exposure(&planes),
     };
     let transfer = opts.transfer;
     let display = move |v: f32| -> f32 {
@@ -695,6 +681,23 @@ pub fn fit_abtf(path: &Path, opts: &ExportOptions) -> Result<Export, PtmError> {
         fitted,
         colour,
     })
+}
+
+/// The exposure at which at most 0.1 % of the samples (every 7th sampled)
+/// clip above 1; 1 when they already fit (photographs).
+pub(crate) fn auto_exposure(planes: &[Vec<f32>]) -> f64 {
+    let mut s: Vec<f32> = planes
+        .iter()
+        .flat_map(|p| p.iter().step_by(7).copied())
+        .filter(|v| v.is_finite())
+        .collect();
+    if s.is_empty() {
+        return 1.0;
+    }
+    let k = (s.len() * 999 / 1000).min(s.len() - 1);
+    s.select_nth_unstable_by(k, f32::total_cmp);
+    let p = f64::from(s[k]);
+    if p > 1.0 { 1.0 / p } else { 1.0 }
 }
 
 fn scales_of<'a>(blocks: impl Iterator<Item = &'a [f64]>) -> ([f32; TERMS], [u8; TERMS]) {
@@ -873,6 +876,7 @@ mod tests {
     /// are right, and evaluating the parsed coefficients at the capture
     /// lights reproduces the fit within what the 8-bit quantization allows.
     #[test]
+    #[allow(clippy::needless_range_loop)] // channels by index, as the file stores them
     fn written_ptm_parses_and_reproduces_the_fit() {
         let dir = tempfile::tempdir().expect("temp");
         let grid = SituationTable::from_grid(

@@ -348,6 +348,9 @@ fn ptm_predict(
     Ok([(p_srgb, fit_srgb, ev_srgb), (p_lin, fit_lin, ev_lin)])
 }
 
+/// A fitted model's prediction: (method, values, fit seconds, evaluation seconds).
+type Prediction = (&'static str, Vec<f64>, f64, f64);
+
 /// HSH predictions at `light` of orders 2 and 3 fitted to display values
 /// (order 3 only when there are at least 9 lights): (method, prediction,
 /// fit seconds, evaluation seconds).
@@ -356,7 +359,7 @@ fn hsh_predict(
     dirs: &[glam::DVec3],
     light: glam::DVec3,
     scale: f64,
-) -> Result<Vec<(&'static str, Vec<f64>, f64, f64)>, RelightEvalError> {
+) -> Result<Vec<Prediction>, RelightEvalError> {
     let mut out = Vec::new();
     for (order, name) in [(2, "hsh2-srgb"), (3, "hsh3-srgb")] {
         if dirs.len() < crate::hsh::terms(order) {

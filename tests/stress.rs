@@ -139,15 +139,13 @@ fn offsets_past_four_gib() {
     assert_passed(&stress::large_offsets());
 }
 
-/// Known issue (reported, not fixed here: `golden::builder`): a golden
-/// part with a stored NaN at one pixel is folded in as a reading of 0 (the
-/// pixel's spread grows 24×), and one with a stored +∞ cannot be registered
-/// ("wrong part or empty turntable?"), because the builder decodes stored
-/// non-finite values the way the reader maps them (NaN → 0, ∞ → f32::MAX)
-/// instead of masking them as compare does. Passes once the builder masks
-/// them.
+/// Fixed (`golden::builder`): a golden part with a stored NaN at one pixel
+/// was folded in as a reading of 0 (the pixel's spread grew 24×), and one
+/// with a stored +∞ could not be registered ("wrong part or empty
+/// turntable?"). The builder now reads stored NaN/∞ as NaN, registers on
+/// the masked registration image and leaves such a pixel of that part out
+/// (count 2 of 3 there, the mean as without the bad value).
 #[test]
-#[ignore = "known issue: the golden builder folds stored NaN/∞ in as readings (golden::builder)"]
 fn golden_parts_with_stored_nonfinite_values_are_masked() {
     let (_keep, dir) = scratch("golden-nonfinite");
     let o = stress::nonfinite_inputs(&dir);

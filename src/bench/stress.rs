@@ -838,10 +838,14 @@ pub fn angles(size: Size) -> StressOutcome {
                 t.is_finite() && p.is_finite() && (0.0..360.0).contains(&p),
                 || format!("angles_from_dir({v:?}) = ({t}, {p})"),
             ),
-            None => c.note(format!(
-                "angles_from_dir({v:?}) is None (its length {} is not a positive finite number)",
-                v.length()
-            )),
+            // Every finite non-zero vector is a direction, also one whose
+            // length overflows or underflows (scaled first).
+            None => c.ok(false, || {
+                format!(
+                    "angles_from_dir({v:?}) is None (its length is {})",
+                    v.length()
+                )
+            }),
         }
         let vis = horizon_visibility(v);
         c.ok((0.0..=1.0).contains(&vis), || {
@@ -1226,7 +1230,7 @@ pub fn golden_many_parts(size: Size, dir: &Path) -> StressOutcome {
 pub fn f16_extremes(dir: &Path) -> StressOutcome {
     let mut c = Check::new(
         "f16_extremes",
-        "f16 storage clamps to ±65504 (so ±∞ and peaks above the f16 range are stored as ±65504, silently), rounds to nearest even (relative error ≤ 2⁻¹¹ in the normal range), keeps subnormals down to 2⁻²⁴ ≈ 6e-8 (absolute error ≤ 2⁻²⁵) and stores NaN as 0; reading back is always finite.",
+        "f16 storage clamps to ±65504 (±∞ too), rounds to nearest even (relative error ≤ 2⁻¹¹ in the normal range), keeps subnormals down to 2⁻²⁴ ≈ 6e-8 (absolute error ≤ 2⁻²⁵) and stores NaN as 0; reading back is always finite. The builder refuses f16 when a full-scale reading of some plane (1 / (intensity × exposure)) exceeds 65504, and counts and warns about samples of float frames above full scale that f16 clips (BuildReport::clipped_samples, warning).",
     );
     let _ = std::fs::create_dir_all(dir);
     let values: Vec<f32> = vec![
@@ -1295,44 +1299,101 @@ pub fn f16_extremes(dir: &Path) -> StressOutcome {
     }
     // A bright specular peak through the builder: a 16×16 frame whose
     // centre reads full scale at an exposure of 10 µs, i.e. 10⁵ in ABTF
-    // units, beyond f16.
-    let src = PeakSource::new(16, 1e-5);
-    let mut stored = Vec::new();
-    for st in [SampleType::F16, SampleType::F32] {
-        let out = dir.join(format!("peak-{}.abtf", st.name()));
+    // units, beyond f16: refused as f16 before any frame is read (a clipped
+    // highlight would be scored as a real value), built as u16 and f32.
+    let src = PeakSource::new(16, 1e-5, 1.0);
+    let build = |src: &PeakSource, st: SampleType, name: &str| {
+        let out = dir.join(format!("{name}-{}.abtf", st.name()));
         let bo = crate::build::BuildOptions {
             sample_type: st,
             ..crate::build::BuildOptions::default()
         };
-        match crate::build::build_abtf(&src, &bo, &out)
-            .map_err(|e| e.to_string())
-            .and_then(|_| AbtfReader::open(&out).map_err(|e| e.to_string()))
-            .and_then(|r| r.plane_f32(0).map_err(|e| e.to_string()))
-        {
-            Ok(p) => stored.push(p),
+        crate::build::build_abtf(src, &bo, &out).and_then(|report| {
+            let plane = AbtfReader::open(&out)?.plane_f32(0)?;
+            Ok((report, plane))
+        })
+    };
+    match build(&src, SampleType::F16, "peak") {
+        Err(crate::build::BuildError::SampleRange { max_value, .. }) => {
+            c.note(format!(
+                "a peak reading full scale at 10 µs ({max_value:.0} in ABTF units) is refused as f16 before any frame is read (u16 and f32 hold it)"
+            ));
+        }
+        Err(e) => c.ok(false, || format!("peak build as f16: unexpected error {e}")),
+        Ok((r, _)) => c.note(format!(
+            "finding: a specular peak reading full scale at 10 µs (1e5 in ABTF units) was built as f16 ({} samples clipped to {F16_MAX}) instead of refused",
+            r.clipped_samples
+        )),
+    }
+    for st in [SampleType::U16, SampleType::F32] {
+        match build(&src, st, "peak") {
+            Ok((r, p)) => {
+                let peak = p.iter().copied().fold(0f32, f32::max);
+                c.ok(r.clipped_samples == 0 && peak > 9e4, || {
+                    format!(
+                        "peak as {}: {} samples clipped, peak {peak} (expected about 1e5)",
+                        st.name(),
+                        r.clipped_samples
+                    )
+                });
+            }
+            Err(e) => c.ok(false, || format!("peak build as {}: {e}", st.name())),
+        }
+    }
+    // A float frame above full scale (an HDR input, 9× at 100 µs: a peak
+    // of 9·10⁴ with a gain of 10⁴ that f16 accepts): the clipped samples
+    // are counted and reported, never silent.
+    let hdr = PeakSource::new(16, 1e-4, 9.0);
+    let mut stored = Vec::new();
+    for st in [SampleType::F16, SampleType::F32] {
+        match build(&hdr, st, "hdr") {
+            Ok((r, p)) => {
+                let expected = p.iter().filter(|v| v.abs() > F16_MAX).count() as u64;
+                if st == SampleType::F16 {
+                    c.ok(r.clipped_samples > 0 && r.warning().is_some(), || {
+                        format!(
+                            "hdr peak as f16: {} clipped samples reported, no warning",
+                            r.clipped_samples
+                        )
+                    });
+                    c.note(format!(
+                        "an HDR frame peaking at 9× full scale (9e4 in ABTF units) as f16: {} of {} samples clipped to {F16_MAX}, counted in BuildReport::clipped_samples ({} planes) and warned about",
+                        r.clipped_samples,
+                        p.len(),
+                        r.clipped_planes
+                    ));
+                } else {
+                    c.ok(r.clipped_samples == 0 && expected > 0, || {
+                        format!(
+                            "hdr peak as f32: {} clipped samples reported",
+                            r.clipped_samples
+                        )
+                    });
+                }
+                stored.push((r, p));
+            }
             Err(e) => {
-                c.ok(false, || format!("peak build as {}: {e}", st.name()));
+                c.ok(false, || format!("hdr peak build as {}: {e}", st.name()));
                 return c.finish();
             }
         }
     }
-    let (f16p, f32p) = (&stored[0], &stored[1]);
+    let (f16p, f32p) = (&stored[0].1, &stored[1].1);
+    let above = f32p.iter().filter(|v| v.abs() > F16_MAX).count() as u64;
+    c.ok(stored[0].0.clipped_samples == above, || {
+        format!(
+            "f16 build reports {} clipped samples, the f32 build holds {above} above {F16_MAX}",
+            stored[0].0.clipped_samples
+        )
+    });
     c.ok(f16p.iter().chain(f32p).all(|v| v.is_finite()), || {
         "a peak build holds a non-finite value".into()
     });
-    let clipped = f16p.iter().filter(|&&v| v >= F16_MAX).count();
     let peak = f32p.iter().copied().fold(0f32, f32::max);
     c.worst(
         "peak clipped by (relative)",
         f64::from((peak - F16_MAX) / peak).max(0.0),
     );
-    if clipped > 0 {
-        c.note(format!(
-            "a specular peak of {peak:.0} (full scale at 10 µs exposure) is stored as {F16_MAX} in f16 ({clipped} of {} samples clipped, no warning); compare's saturation limit (saturation_level / exposure_s = {:.0}) lies above the clip, so clipped pixels are scored as if they were real values",
-            f16p.len(),
-            0.98 / 1e-5
-        ));
-    }
     let below: Vec<f64> = f16p
         .iter()
         .zip(f32p)
@@ -1347,16 +1408,18 @@ pub fn f16_extremes(dir: &Path) -> StressOutcome {
     c.finish()
 }
 
-/// A one-plane rig source: a Gaussian specular peak reading full scale at
-/// the centre, at `exposure_s`.
+/// A one-plane rig source: a Gaussian specular peak reading `peak` × full
+/// scale at the centre (above 1: an HDR float frame), at `exposure_s`.
 struct PeakSource {
     geometry: crate::rig::CaptureGeometry,
     frames: Vec<crate::rig::FrameInfo>,
+    peak: f64,
 }
 
 impl PeakSource {
-    fn new(side: u32, exposure_s: f64) -> Self {
+    fn new(side: u32, exposure_s: f64, peak: f64) -> Self {
         Self {
+            peak,
             geometry: crate::rig::CaptureGeometry {
                 camera_px: [side, side],
                 channels: 1,
@@ -1393,7 +1456,8 @@ impl crate::rig::FrameSource for PeakSource {
         for y in 0..s {
             for x in 0..s {
                 let r2 = (f64::from(x) - c).powi(2) + (f64::from(y) - c).powi(2);
-                img.data[(y * s + x) as usize] = (0.02 + (-r2 / 4.0).exp()).min(1.0) as f32;
+                img.data[(y * s + x) as usize] =
+                    ((0.02 + (-r2 / 4.0).exp()).min(1.0) * self.peak) as f32;
             }
         }
         Ok(img)
@@ -1768,7 +1832,7 @@ pub fn registration_extremes(size: Size) -> StressOutcome {
 pub fn nonfinite_inputs(dir: &Path) -> StressOutcome {
     let mut c = Check::new(
         "nonfinite_inputs",
-        "The ABTF writer stores NaN as 0 and ±∞ as ±f32::MAX and counts them (AbtfWriter::nonfinite_replaced); decoding maps stored NaN/∞ the same way, while compare reads the stored bytes, counts non-finite values and leaves them unscored (summary: non_finite_values, the max_invalid_fraction rule); registration masks them; the renderer sanitizes in-memory planes.",
+        "The ABTF writer stores NaN as 0 and ±∞ as ±f32::MAX and counts them (AbtfWriter::nonfinite_replaced); decoding maps stored NaN/∞ the same way, while compare reads the stored bytes, counts non-finite values and leaves them unscored (summary: non_finite_values, the max_invalid_fraction rule); registration masks them; the golden builder reads them as NaN, registers on the masked image and leaves that pixel of that part out (count one lower there); the renderer sanitizes in-memory planes.",
     );
     let _ = std::fs::remove_dir_all(dir);
     let _ = std::fs::create_dir_all(dir);
@@ -1858,22 +1922,42 @@ pub fn nonfinite_inputs(dir: &Path) -> StressOutcome {
         let list = [parts[0].clone(), bad, parts[2].clone()];
         match build_golden(&list, &g, &golden_options()).map_err(|e| e.to_string()).and_then(|_| GoldenModel::open(&g).map_err(|e| e.to_string())) {
             Ok(m) => {
+                // The values are T + 0.3 k for parts k = 0, 1, 2, so the
+                // mean of parts 0 and 2 is the three parts' mean: masking
+                // part 1 at the pixel leaves the mean as the clean model's
+                // (and M2 too: 2 · 0.3² either way), with count 2 there.
+                let p = at(20, 20);
+                let count = m.valid_count().get(p).copied().unwrap_or(0);
+                c.ok(count == 2, || {
+                    format!("golden with a stored {label}: count {count} at the pixel, expected 2 (the part masked)")
+                });
+                let clean = GoldenModel::open(&gdir);
                 let (mut mean, mut sd) = (vec![0f32; (w * h) as usize], vec![0f32; (w * h) as usize]);
                 let (mut ref_mean, mut ref_sd) = (mean.clone(), sd.clone());
-                let clean = GoldenModel::open(&gdir);
-                if m.mean_and_spread_plane(0, &mut mean, &mut sd).is_ok()
-                    && let Ok(cm) = clean
-                    && cm.mean_and_spread_plane(0, &mut ref_mean, &mut ref_sd).is_ok()
-                {
-                    c.ok(mean.iter().chain(&sd).all(|x| x.is_finite()), || {
-                        format!("golden with a stored {label}: non-finite mean or spread")
-                    });
-                    let p = at(20, 20);
-                    c.note(format!(
-                        "finding: a golden part with a stored {label} at one pixel: the golden mean there is {:.4e} ± {:.4e} against {:.4} ± {:.4} without it: the builder decodes NaN as 0 and +∞ as f32::MAX and folds them in as readings",
-                        mean[p], sd[p], ref_mean[p], ref_sd[p]
-                    ));
+                let mut worst_mean = 0f64;
+                for s in 0..n {
+                    if m.mean_and_spread_plane(s, &mut mean, &mut sd).is_ok()
+                        && let Ok(cm) = &clean
+                        && cm.mean_and_spread_plane(s, &mut ref_mean, &mut ref_sd).is_ok()
+                    {
+                        c.ok(mean.iter().chain(&sd).all(|x| x.is_finite()), || {
+                            format!("golden with a stored {label}: non-finite mean or spread in situation {s}")
+                        });
+                        let rel = f64::from((mean[p] - ref_mean[p]).abs() / ref_mean[p].abs().max(1e-30));
+                        worst_mean = worst_mean.max(rel);
+                        // Two parts instead of three: a wider predictive
+                        // spread, never the 24x of a reading folded in.
+                        let ratio = sd[p] / ref_sd[p];
+                        if rel > 1e-4 || !(0.5..=2.0).contains(&ratio) {
+                            c.note(format!(
+                                "finding: a golden part with a stored {label} at one pixel: the golden mean there is {:.4e} ± {:.4e} in situation {s} against {:.4} ± {:.4} without it (count {count}): the stored value reached the statistics",
+                                mean[p], sd[p], ref_mean[p], ref_sd[p]
+                            ));
+                            break;
+                        }
+                    }
                 }
+                c.worst(&format!("golden mean at a stored {label}, relative to the clean model"), worst_mean);
             }
             Err(e) => c.note(format!(
                 "finding: a golden part with a stored {label} at one pixel cannot join a golden model: {e} (the builder's registration image decodes it as a reading; compare's masks it)"

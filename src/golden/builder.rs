@@ -22,7 +22,15 @@
 //! Validity is per pixel: a golden pixel whose source position in a part
 //! falls outside that part's image is not accumulated for that part, so the
 //! count is a per-pixel plane, not one number. The reference part covers
-//! every golden pixel, so every count is at least 1.
+//! every golden pixel, so every count is at least 1, except where parts
+//! hold non-finite stored values (an ABTF from another tool or a corrupted
+//! one: this crate's writer never stores them). Those are read as NaN, never
+//! as readings (the reader's `read_plane_f32` would make a NaN a 0 and +∞
+//! `f32::MAX`), and a part's pixel that holds one in any situation is left
+//! out for that part at every golden pixel its warp reaches, in every
+//! situation, so the one count per pixel stays exact. A golden pixel that no
+//! part covers has count 0 and mean 0, which `compare` leaves unscored
+//! (dark).
 //!
 //! Atomicity: everything is written into `.NAME.tmp-PID-N` beside the target
 //! and only a complete, synced folder is moved into place (a rename for a new
@@ -40,7 +48,9 @@ use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::image_buf::ImageF32;
 use crate::inspect::deviation::SpreadModel;
-use crate::inspect::planes::{AzimuthBlend, RegistrationImage, blend_decoded};
+use crate::inspect::planes::{
+    AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
+};
 use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
 use rayon::prelude::*;
@@ -433,6 +443,29 @@ fn fold_plane(
     }
 }
 
+/// The pixels of a part (its own frame) that hold a non-finite stored
+/// value in some situation or channel, from the non-finite counts per plane
+/// of its registration image: `None` (no scan) when there are none; else
+/// only the planes that hold some are decoded again.
+fn nonfinite_pixels(
+    reader: &AbtfReader,
+    bad_per_plane: &[u64],
+) -> Result<Option<Vec<bool>>, GoldenError> {
+    if bad_per_plane.iter().all(|&b| b == 0) {
+        return Ok(None);
+    }
+    let ch = reader.header().channels as usize;
+    let mut bad = vec![false; reader.header().width as usize * reader.header().height as usize];
+    let mut buf = vec![0f32; reader.samples_per_plane()];
+    for (i, _) in bad_per_plane.iter().enumerate().filter(|(_, b)| **b > 0) {
+        PlaneView::open(reader, i)?.decode_into(&mut buf);
+        for (b, px) in bad.iter_mut().zip(buf.chunks_exact(ch)) {
+            *b |= px.iter().any(|v| !v.is_finite());
+        }
+    }
+    Ok(Some(bad))
+}
+
 /// How a part reaches the golden frame: `None` for the reference part of a
 /// new model (identity, no resampling), else the registration result and,
 /// when the azimuth is compensated (`GoldenOptions::azimuth`, off by
@@ -442,6 +475,10 @@ struct Placement {
     rigid: Option<Rigid>,
     result: Option<RegistrationResult>,
     blend: Option<AzimuthBlend>,
+    /// The part's pixels (its own frame) holding a non-finite stored value
+    /// in some situation or channel; `None` when it holds none (every part
+    /// this crate wrote).
+    nonfinite: Option<Vec<bool>>,
 }
 
 impl Placement {
@@ -525,10 +562,14 @@ pub(crate) fn run(
     };
     // An extension registers on the model's own kind of image.
     let kind = prior.map_or(opts.registration_image, |g| g.info().registration_image);
+    // The reference part's non-finite stored values per plane (a new model
+    // computes its registration image here, not again below).
+    let mut reference_bad: Option<Vec<u64>> = None;
     let reference: ImageF32 = match prior {
         Some(g) => g.registration_image().clone(),
         None => {
-            let img = registration_image_of(&inputs[0].reader, kind)?;
+            let (img, bad) = registration_image_checked_with(&inputs[0].reader, kind)?;
+            reference_bad = Some(bad);
             note_image();
             img
         }
@@ -540,14 +581,16 @@ pub(crate) fn run(
             if cancelled() {
                 return Err(GoldenError::Cancelled);
             }
-            let placement = if prior.is_none() && k == 0 {
+            let placement = if let (0, Some(bad)) = (k, &reference_bad) {
                 Placement {
                     rigid: None,
                     result: None,
                     blend: None,
+                    nonfinite: nonfinite_pixels(&part.reader, bad)?,
                 }
             } else {
-                let img = registration_image_of(&part.reader, kind)?;
+                let (img, bad) = registration_image_checked_with(&part.reader, kind)?;
+                let nonfinite = nonfinite_pixels(&part.reader, &bad)?;
                 note_image();
                 let r = register(&reference, &img, &opts.register).map_err(|source| {
                     GoldenError::Register {
@@ -567,6 +610,7 @@ pub(crate) fn run(
                     rigid: Some(r.golden_from_sample),
                     result: Some(r),
                     blend,
+                    nonfinite,
                 }
             };
             progress(&GoldenProgress::Registered {
@@ -582,12 +626,19 @@ pub(crate) fn run(
 
     // Which golden pixels each part covers: the validity of its warp (the
     // same warp as the planes', of a constant image, so the masks agree).
+    // A part's pixel with a non-finite stored value is NaN in that image,
+    // so every golden pixel whose warp taps touch it is left out for that
+    // part, in every situation (`masks`): the warp's taps are the same in
+    // every plane, so a plane's non-finite values never reach a golden
+    // pixel the mask admits, and one count per pixel stays exact for all
+    // situations (the format's count plane).
     let (width, height) = (frame.width, frame.height);
     let pixels = width as usize * height as usize;
     let mut batch_count = vec![0u32; pixels];
     let mut valid_fraction = Vec::with_capacity(placements.len());
+    let mut masks: Vec<Option<Vec<bool>>> = Vec::with_capacity(placements.len());
     {
-        let ones = ImageF32 {
+        let mut ones = ImageF32 {
             width,
             height,
             channels: 1,
@@ -596,11 +647,19 @@ pub(crate) fn run(
         let mut warped = ImageF32::new(0, 0, 0);
         let mut valid = Vec::new();
         for (part, placement) in inputs.iter().zip(&placements) {
+            if let Some(bad) = &placement.nonfinite {
+                for (o, &b) in ones.data.iter_mut().zip(bad) {
+                    *o = if b { f32::NAN } else { 1.0 };
+                }
+            }
             let covered = match &placement.rigid {
                 None => {
                     valid.clear();
-                    valid.resize(pixels, true);
-                    pixels
+                    match &placement.nonfinite {
+                        None => valid.resize(pixels, true),
+                        Some(bad) => valid.extend(bad.iter().map(|&b| !b)),
+                    }
+                    valid.iter().filter(|&&ok| ok).count()
                 }
                 Some(rigid) => warp_rigid_into(&ones, rigid, resample, &mut warped, &mut valid)
                     .map_err(|source| GoldenError::Warp {
@@ -608,6 +667,12 @@ pub(crate) fn run(
                         source,
                     })?,
             };
+            if placement.nonfinite.is_some() {
+                ones.data.fill(1.0);
+                masks.push(Some(valid.clone()));
+            } else {
+                masks.push(None);
+            }
             for (c, &ok) in batch_count.iter_mut().zip(&valid) {
                 *c += u32::from(ok);
             }
@@ -726,26 +791,41 @@ pub(crate) fn run(
             w.m2.fill(0.0);
             w.n.fill(0);
             let ch = frame.channels as usize;
-            for (part, placement) in inputs.iter().zip(&placements) {
+            for ((part, placement), mask) in inputs.iter().zip(&placements).zip(&masks) {
+                // Decoded with stored NaN/∞ as NaN (not as the reader's 0 or
+                // ±f32::MAX), so that they can never pass for readings.
+                let decode = |j: usize, buf: &mut [f32]| {
+                    PlaneView::open(&part.reader, j).map(|view| {
+                        view.decode_into(buf);
+                    })
+                };
                 match &placement.blend {
-                    None => part.reader.read_plane_f32(i, &mut w.img.data)?,
+                    None => decode(i, &mut w.img.data)?,
                     // The part's planes blended at φ − ψ, decoded per part
                     // and situation (no cache: it would hold planes per
                     // part and worker).
-                    Some(b) => {
-                        blend_decoded(b.recipe(i), &mut w.img.data, &mut w.scratch, |j, buf| {
-                            part.reader.read_plane_f32(j, buf)
-                        })?
-                    }
+                    Some(b) => blend_decoded(b.recipe(i), &mut w.img.data, &mut w.scratch, decode)?,
                 }
                 match &placement.rigid {
-                    None => fold_plane(&w.img.data, None, ch, &mut w.mean, &mut w.m2, &mut w.n),
+                    None => fold_plane(
+                        &w.img.data,
+                        mask.as_deref(),
+                        ch,
+                        &mut w.mean,
+                        &mut w.m2,
+                        &mut w.n,
+                    ),
                     Some(rigid) => {
                         warp_rigid_into(&w.img, rigid, resample, &mut w.warped, &mut w.valid)
                             .map_err(|source| GoldenError::Warp {
                                 path: part.path.clone(),
                                 source,
                             })?;
+                        if let Some(m) = mask {
+                            // The part's mask over all situations, not this
+                            // plane's own (which may admit more pixels).
+                            w.valid.copy_from_slice(m);
+                        }
                         fold_plane(
                             &w.warped.data,
                             Some(&w.valid),

@@ -60,7 +60,9 @@ impl Situation {
         Some(Self {
             theta_deg,
             phi_deg,
-            dir: dir.normalize(),
+            // Scaled like `angles_from_dir`, so that a length that overflows
+            // or underflows cannot make the unit vector NaN or zero.
+            dir: scaled_for_length(dir)?.normalize(),
         })
     }
 }
@@ -113,9 +115,32 @@ pub fn dir_from_angles(theta_deg: f64, phi_deg: f64) -> DVec3 {
     DVec3::new(st * cp, st * sp, ct)
 }
 
+/// `dir` ready for its length to be computed in f64: as it is when its
+/// largest component lies in [1e-150, 1e150] (the squares neither overflow
+/// nor lose bits to underflow, and results are those of the plain formula),
+/// else divided by its largest |component| (which is then ±1). `None` for a
+/// zero or non-finite vector.
+fn scaled_for_length(dir: DVec3) -> Option<DVec3> {
+    if !dir.is_finite() {
+        return None;
+    }
+    let m = dir.abs().max_element();
+    if m == 0.0 {
+        return None;
+    }
+    Some(if (1e-150..=1e150).contains(&m) {
+        dir
+    } else {
+        dir / m
+    })
+}
+
 /// A direction (any length > 0, finite) to (θ, φ) in degrees; φ is 0 at the
-/// pole. `None` for a zero or non-finite vector.
+/// pole. `None` for a zero or non-finite vector. Any finite non-zero vector
+/// is a direction, also one whose length overflows or underflows f64
+/// (1e300, 1e300, 1e300): it is scaled by its largest component first.
 pub fn angles_from_dir(dir: DVec3) -> Option<(f64, f64)> {
+    let dir = scaled_for_length(dir)?;
     let len = dir.length();
     if !len.is_finite() || len <= 0.0 {
         return None;
@@ -902,6 +927,56 @@ mod tests {
         assert_eq!(angles_from_dir(DVec3::new(f64::NAN, 0.0, 1.0)), None);
         let s = Situation::from_dir(DVec3::new(0.0, 2.0, 0.0)).expect("non-zero");
         assert!((s.theta_deg - 90.0).abs() < 1e-12 && (s.phi_deg - 90.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn directions_whose_length_overflows_or_underflows_are_directions() {
+        // θ of (1, 1, 1) is atan(√2), φ 45°.
+        let diag = 2f64.sqrt().atan().to_degrees();
+        for (v, theta, phi) in [
+            (DVec3::splat(1e300), diag, 45.0),
+            (DVec3::splat(1e-300), diag, 45.0),
+            (DVec3::splat(f64::MAX), diag, 45.0),
+            (DVec3::new(5e-324, 0.0, 5e-324), 45.0, 0.0),
+            (DVec3::new(0.0, -1e200, 0.0), 90.0, 270.0),
+            (DVec3::new(0.0, 0.0, -1e-320), 180.0, 0.0),
+            (DVec3::new(1e-170, 1e-170, 0.0), 90.0, 45.0),
+        ] {
+            let (t, p) = angles_from_dir(v).unwrap_or_else(|| panic!("{v:?} rejected"));
+            assert!(
+                (t - theta).abs() < 1e-12 && (p - phi).abs() < 1e-12,
+                "{v:?}: expected ({theta}, {phi}), got ({t}, {p})"
+            );
+            let s = Situation::from_dir(v).unwrap_or_else(|| panic!("{v:?} rejected"));
+            assert!(
+                (s.dir.length() - 1.0).abs() < 1e-15,
+                "{v:?}: |dir| = {}",
+                s.dir.length()
+            );
+            assert!(
+                (s.dir - dir_from_angles(theta, phi)).length() < 1e-12,
+                "{v:?}: dir {:?}",
+                s.dir
+            );
+        }
+        // Unchanged inside the range: the plain formula's bits.
+        let v = DVec3::new(0.3, -0.4, 1.2);
+        let d = v / v.length();
+        let rho = (d.x * d.x + d.y * d.y).sqrt();
+        assert_eq!(
+            angles_from_dir(v),
+            Some((
+                rho.atan2(d.z).to_degrees(),
+                wrap_deg(d.y.atan2(d.x).to_degrees())
+            ))
+        );
+        for v in [
+            DVec3::ZERO,
+            DVec3::new(f64::INFINITY, 0.0, 0.0),
+            DVec3::new(f64::NAN, 1e300, 0.0),
+        ] {
+            assert_eq!(angles_from_dir(v), None, "{v:?}");
+        }
     }
 
     #[test]

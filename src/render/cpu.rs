@@ -47,10 +47,120 @@ pub struct GBuffer {
 /// Rasterize `mesh` with `clip_from_world` into a `width` × `height`
 /// G-buffer (pixel centres at (x + 0.5, y + 0.5), y down, as wgpu).
 pub fn rasterize(mesh: &Mesh, clip_from_world: Mat4, width: u32, height: u32) -> GBuffer {
-    let (wf, hf) = (width as f32, height as f32);
     let npx = width as usize * height as usize;
-    let mut depth = vec![f32::INFINITY; npx];
-    let mut frags: Vec<Option<Fragment>> = vec![None; npx];
+    let mut target = Dense {
+        depth: vec![f32::INFINITY; npx],
+        frags: vec![None; npx],
+    };
+    rasterize_into(mesh, clip_from_world, width, height, &mut target);
+    GBuffer {
+        width,
+        height,
+        frags: target.frags,
+    }
+}
+
+/// Where the rasterizer writes: which pixels it covers, their depth so far,
+/// and the nearest fragment.
+trait RasterTarget {
+    /// Whether pixel (x, y) is wanted at all.
+    fn admits(&self, x: u32, y: u32) -> bool;
+    /// Whether any pixel of the rectangle x0..=x1 × y0..=y1 may be wanted
+    /// (a triangle whose box holds none is skipped).
+    fn admits_any(&self, x0: u32, y0: u32, x1: u32, y1: u32) -> bool;
+    /// The depth stored at pixel `i` (+∞ when none).
+    fn depth(&self, i: usize) -> f32;
+    fn put(&mut self, i: usize, z: f32, f: Fragment);
+}
+
+/// Every pixel, dense (the renderer's G-buffer).
+struct Dense {
+    depth: Vec<f32>,
+    frags: Vec<Option<Fragment>>,
+}
+
+impl RasterTarget for Dense {
+    #[inline(always)]
+    fn admits(&self, _: u32, _: u32) -> bool {
+        true
+    }
+    #[inline(always)]
+    fn admits_any(&self, _: u32, _: u32, _: u32, _: u32) -> bool {
+        true
+    }
+    #[inline(always)]
+    fn depth(&self, i: usize) -> f32 {
+        self.depth[i]
+    }
+    #[inline(always)]
+    fn put(&mut self, i: usize, z: f32, f: Fragment) {
+        self.depth[i] = z;
+        self.frags[i] = Some(f);
+    }
+}
+
+/// The pixels of a full-resolution frame whose cell of a coarse grid
+/// (`cells_w` × `cells_h` over the same view) is flagged, sparse: the
+/// needed set's refinement along silhouettes and creases.
+struct Sparse<'a> {
+    width: u32,
+    height: u32,
+    cells_w: u32,
+    cells_h: u32,
+    flagged: &'a [bool],
+    frags: std::collections::HashMap<usize, (f32, Fragment)>,
+}
+
+impl Sparse<'_> {
+    /// The coarse cell holding pixel (x, y): the one whose view footprint
+    /// contains the pixel centre.
+    #[inline]
+    fn cell_xy(&self, x: u32, y: u32) -> (usize, usize) {
+        let cx = ((u64::from(x) * 2 + 1) * u64::from(self.cells_w) / (2 * u64::from(self.width)))
+            .min(u64::from(self.cells_w) - 1);
+        let cy = ((u64::from(y) * 2 + 1) * u64::from(self.cells_h) / (2 * u64::from(self.height)))
+            .min(u64::from(self.cells_h) - 1);
+        (cx as usize, cy as usize)
+    }
+
+    #[inline]
+    fn cell_of(&self, x: u32, y: u32) -> usize {
+        let (cx, cy) = self.cell_xy(x, y);
+        cy * self.cells_w as usize + cx
+    }
+}
+
+impl RasterTarget for Sparse<'_> {
+    #[inline]
+    fn admits(&self, x: u32, y: u32) -> bool {
+        self.flagged[self.cell_of(x, y)]
+    }
+    fn admits_any(&self, x0: u32, y0: u32, x1: u32, y1: u32) -> bool {
+        let ((cx0, cy0), (cx1, cy1)) = (self.cell_xy(x0, y0), self.cell_xy(x1, y1));
+        let cw = self.cells_w as usize;
+        (cy0..=cy1).any(|cy| {
+            self.flagged[cy * cw + cx0..=cy * cw + cx1]
+                .iter()
+                .any(|&f| f)
+        })
+    }
+    fn depth(&self, i: usize) -> f32 {
+        self.frags.get(&i).map_or(f32::INFINITY, |e| e.0)
+    }
+    fn put(&mut self, i: usize, z: f32, f: Fragment) {
+        self.frags.insert(i, (z, f));
+    }
+}
+
+/// The rasterizer proper (see [`rasterize`]), into any target.
+fn rasterize_into<T: RasterTarget>(
+    mesh: &Mesh,
+    clip_from_world: Mat4,
+    width: u32,
+    height: u32,
+    target: &mut T,
+) {
+    let (wf, hf) = (width as f32, height as f32);
     let clip: Vec<Vec4> = mesh
         .vertices
         .iter()
@@ -95,6 +205,9 @@ pub fn rasterize(mesh: &Mesh, clip_from_world: Mat4, width: u32, height: u32) ->
             continue;
         }
         let (x1, y1) = (x1 as u32, y1 as u32);
+        if x0 > x1 || y0 > y1 || !target.admits_any(x0, y0, x1, y1) {
+            continue;
+        }
         let v = idx.map(|i| &mesh.vertices[i]);
         let p = v.map(|v| Vec3::from_array(v.position));
         let face_normal = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
@@ -102,6 +215,9 @@ pub fn rasterize(mesh: &Mesh, clip_from_world: Mat4, width: u32, height: u32) ->
         for y in y0..=y1 {
             let py = y as f32 + 0.5;
             for x in x0..=x1 {
+                if !target.admits(x, y) {
+                    continue;
+                }
                 let px = x as f32 + 0.5;
                 let b0 = edge(s[1], s[2], px, py) / area;
                 let b1 = edge(s[2], s[0], px, py) / area;
@@ -114,10 +230,9 @@ pub fn rasterize(mesh: &Mesh, clip_from_world: Mat4, width: u32, height: u32) ->
                     continue;
                 }
                 let i = y as usize * width as usize + x as usize;
-                if z >= depth[i] {
+                if z >= target.depth(i) {
                     continue;
                 }
-                depth[i] = z;
                 // Perspective-correct weights.
                 let q = [b0 * inv_w[0], b1 * inv_w[1], b2 * inv_w[2]];
                 let qs = q[0] + q[1] + q[2];
@@ -135,20 +250,19 @@ pub fn rasterize(mesh: &Mesh, clip_from_world: Mat4, width: u32, height: u32) ->
                     v[0].uv[0] * q[0] + v[1].uv[0] * q[1] + v[2].uv[0] * q[2],
                     v[0].uv[1] * q[0] + v[1].uv[1] * q[1] + v[2].uv[1] * q[2],
                 ];
-                frags[i] = Some(Fragment {
-                    uv,
-                    pos,
-                    normal,
-                    tangent: [t.x, t.y, t.z, sign],
-                    face_normal,
-                });
+                target.put(
+                    i,
+                    z,
+                    Fragment {
+                        uv,
+                        pos,
+                        normal,
+                        tangent: [t.x, t.y, t.z, sign],
+                        face_normal,
+                    },
+                );
             }
         }
-    }
-    GBuffer {
-        width,
-        height,
-        frags,
     }
 }
 
@@ -210,11 +324,39 @@ pub fn needed_situations(
 /// from (the frame itself may be larger).
 pub const NEEDED_SET_MAX_SIDE: u32 = 256;
 
-/// The needed set of a frame for the GPU upload: computed from a G-buffer at
-/// most [`NEEDED_SET_MAX_SIDE`] on a side covering the same view, with a
-/// margin that covers the directions between its samples (0.05° plus 0.6 ×
-/// the 90th percentile of the angle between neighbouring samples' light
-/// directions, at most 10°).
+/// Slack of the needed set for the GPU's f32 arithmetic (degrees).
+const NEEDED_EPS_DEG: f64 = 0.05;
+
+/// A coarse sample whose light direction differs from a neighbour's by
+/// more than this (degrees) is refined at full resolution instead of
+/// widening its margin (creases, occlusion edges, strong curvature).
+const REFINE_DEG: f32 = 3.0;
+
+/// The needed set of a frame for the GPU upload: every situation (and the
+/// pole plane) that a full-resolution fragment can reach, computed from a
+/// G-buffer at most [`NEEDED_SET_MAX_SIDE`] on a side covering the same
+/// view.
+///
+/// Why not one global margin: the light direction in the tangent frame is
+/// smooth inside a surface, but at a silhouette the normal turns by up to
+/// 90° within the last coarse pixel, and the full-resolution pixels there
+/// reach situations no coarse sample does (a 512² sphere missed 2 of 53
+/// situations with the former 90th-percentile margin). So:
+///
+/// - a coarse sample with all eight neighbours covered and within
+///   [`REFINE_DEG`] of its own direction marks every situation within its
+///   local margin (the largest neighbour angle, plus 0.05°): any
+///   full-resolution pixel of its cell lies within half a coarse pixel of
+///   it, inside the neighbourhood, where the direction moves by less than
+///   that; the margin is converted to φ by 1/sin θ, and near the pole
+///   covers the whole first ring;
+/// - every other cell (silhouettes, the empty side of them, creases,
+///   occlusion edges, a light that reaches one side only), dilated by one
+///   cell, is rasterized at full resolution and marks exactly what its
+///   fragments reach (plus 0.05°).
+///
+/// At stride 1 (frames up to [`NEEDED_SET_MAX_SIDE`]) the G-buffer is the
+/// frame and every fragment marks its own situations.
 pub fn needed_for_frame(
     mesh: &Mesh,
     clip_from_world: Mat4,
@@ -231,34 +373,214 @@ pub fn needed_for_frame(
         spec_h.div_ceil(stride).max(1),
     );
     let gb = rasterize(mesh, clip_from_world, w, h);
-    let mut margin = 0.05f64;
-    if stride > 1 {
-        let mut diffs: Vec<f32> = Vec::new();
-        for row in gb.frags.chunks_exact(w as usize) {
-            for pair in row.windows(2) {
-                if let (Some(a), Some(b)) = (pair[0], pair[1]) {
-                    for light in lights {
-                        if let (Some((la, _)), Some((lb, _))) =
-                            (shade::light_at(light, a.pos), shade::light_at(light, b.pos))
-                        {
-                            let ta = shade::to_tangent(la, frame_of(&a), offset);
-                            let tb = shade::to_tangent(lb, frame_of(&b), offset);
-                            diffs.push(ta.angle_between(tb).to_degrees());
+    if stride == 1 {
+        return needed_situations(&gb, interp, lights, offset, NEEDED_EPS_DEG);
+    }
+    let (wu, hu) = (w as usize, h as usize);
+    let nl = lights.len();
+    // Tangent-frame light direction per coarse pixel and light.
+    let dirs: Vec<Option<Vec3>> = gb
+        .frags
+        .iter()
+        .flat_map(|f| {
+            lights.iter().map(move |light| {
+                let f = f.as_ref()?;
+                let (l, _) = shade::light_at(light, f.pos)?;
+                Some(shade::to_tangent(l, frame_of(f), offset))
+            })
+        })
+        .collect();
+    // Per coarse pixel: the largest angle to a neighbour, or refine
+    // (rows in parallel).
+    let mut refine = vec![false; wu * hu];
+    let mut local = vec![0f32; wu * hu];
+    local
+        .par_chunks_mut(wu)
+        .zip(refine.par_chunks_mut(wu))
+        .enumerate()
+        .for_each(|(y, (lrow, rrow))| {
+            for x in 0..wu {
+                let p = y * wu + x;
+                let covered = gb.frags[p].is_some();
+                // The smallest cosine to a neighbour (one acos per pixel).
+                let mut min_cos = 1f32;
+                let mut edge = false;
+                for ny in y.saturating_sub(1)..(y + 2).min(hu) {
+                    for nx in x.saturating_sub(1)..(x + 2).min(wu) {
+                        // Beyond the frame's border nothing is seen.
+                        let q = ny * wu + nx;
+                        if q == p {
+                            continue;
                         }
+                        if gb.frags[q].is_some() != covered {
+                            edge = true;
+                            continue;
+                        }
+                        if !covered {
+                            continue;
+                        }
+                        for k in 0..nl {
+                            match (dirs[p * nl + k], dirs[q * nl + k]) {
+                                (Some(a), Some(b)) => {
+                                    let c = a.dot(b) / (a.length() * b.length());
+                                    // NaN (a zero vector): the widest angle.
+                                    min_cos = if c.is_nan() { -1.0 } else { min_cos.min(c) };
+                                }
+                                (None, None) => {}
+                                _ => edge = true,
+                            }
+                        }
+                    }
+                }
+                let worst = min_cos.clamp(-1.0, 1.0).acos().to_degrees();
+                lrow[x] = worst;
+                rrow[x] = edge || worst > REFINE_DEG;
+            }
+        });
+    // Dilate by one cell: the cell mapping of full-resolution pixels and
+    // the coarse raster's coverage agree only to a pixel.
+    let mut flagged = refine.clone();
+    for y in 0..hu {
+        for x in 0..wu {
+            if refine[y * wu + x] {
+                for ny in y.saturating_sub(1)..(y + 2).min(hu) {
+                    for nx in x.saturating_sub(1)..(x + 2).min(wu) {
+                        flagged[ny * wu + nx] = true;
                     }
                 }
             }
         }
-        if !diffs.is_empty() {
-            let k = (diffs.len() * 9 / 10).min(diffs.len() - 1);
-            diffs.select_nth_unstable_by(k, f32::total_cmp);
-            let p90 = f64::from(diffs[k]);
-            if p90.is_finite() {
-                margin += (0.6 * p90).min(10.0);
+    }
+    let n = shade::situation_count(interp);
+    let (mut need, mut pole) = (0..wu * hu)
+        .into_par_iter()
+        .with_min_len(4096)
+        .fold(
+            || (vec![false; n], false),
+            |(mut need, mut pole), p| {
+                if !flagged[p] && gb.frags[p].is_some() {
+                    let margin = f64::from(local[p]) + NEEDED_EPS_DEG;
+                    for lt in dirs[p * nl..(p + 1) * nl].iter().flatten() {
+                        mark_within(interp, *lt, margin, &mut need, &mut pole);
+                    }
+                }
+                (need, pole)
+            },
+        )
+        .reduce(
+            || (vec![false; n], false),
+            |(mut a, pa), (b, pb)| {
+                a.iter_mut().zip(b).for_each(|(x, y)| *x |= y);
+                (a, pa || pb)
+            },
+        );
+    if flagged.iter().any(|&f| f) {
+        let mut fine = Sparse {
+            width: spec_w,
+            height: spec_h,
+            cells_w: w,
+            cells_h: h,
+            flagged: &flagged,
+            frags: std::collections::HashMap::new(),
+        };
+        rasterize_into(mesh, clip_from_world, spec_w, spec_h, &mut fine);
+        for (_, f) in fine.frags.values() {
+            let frame = frame_of(f);
+            for light in lights {
+                if let Some((l, _)) = shade::light_at(light, f.pos) {
+                    let lt = shade::to_tangent(l, frame, offset);
+                    shade::mark_needed_in(interp, lt, NEEDED_EPS_DEG, &mut need, &mut pole);
+                }
             }
         }
     }
-    needed_situations(&gb, interp, lights, offset, margin)
+    let list = need
+        .iter()
+        .enumerate()
+        .filter_map(|(k, &b)| b.then_some(k))
+        .collect();
+    (list, pole)
+}
+
+/// Mark every situation a light direction within `margin_deg` of arc of
+/// `lt` (tangent frame) can blend, and the pole plane when it can.
+///
+/// Grid tables: the θ rings and φ columns bracketing θ ± margin and
+/// φ ± margin / sin θ (the whole first ring and the pole when the margin
+/// reaches the pole), all their combinations, on top of
+/// [`shade::mark_needed`] at `lt` itself; unlike sampling the corners of the
+/// box this holds for margins wider than a grid cell. Scattered tables:
+/// the triangulation's own arc margin.
+fn mark_within(
+    interp: Interpolation<'_>,
+    lt: Vec3,
+    margin_deg: f64,
+    need: &mut [bool],
+    pole: &mut bool,
+) {
+    let g = match interp {
+        Interpolation::Grid(g) => g,
+        Interpolation::Scattered(_) => {
+            shade::mark_needed_in(interp, lt, margin_deg, need, pole);
+            return;
+        }
+    };
+    shade::mark_needed(g, lt, NEEDED_EPS_DEG, need, pole);
+    let d = glam::DVec3::new(f64::from(lt.x), f64::from(lt.y), f64::from(lt.z));
+    let Some((theta, phi)) = crate::lighting::angles_from_dir(d) else {
+        return;
+    };
+    let m = margin_deg.max(0.0);
+    if theta - m >= 90.0 {
+        // Below the horizon everywhere within the margin: no light.
+        return;
+    }
+    let (th, ph) = (&g.thetas_deg, &g.phis_deg);
+    if th.is_empty() || ph.is_empty() {
+        return;
+    }
+    let (lo, hi) = ((theta - m).max(0.0), (theta + m).min(90.0));
+    // Rings: from the one at or below `lo` to the one at or above `hi`
+    // (clamped: above the last ring the weights use the last one).
+    let i0 = th.partition_point(|&t| t <= lo).saturating_sub(1);
+    let i1 = th.partition_point(|&t| t < hi).min(th.len() - 1);
+    if lo < th[0] {
+        *pole = true;
+    }
+    // φ half-width: an arc of m moves φ by at most m / sin θ', θ' the
+    // smallest θ within the margin; through the pole, every φ.
+    let all_phi = theta - m <= 0.0 || {
+        let s = (theta - m).to_radians().sin();
+        m / s >= 180.0
+    };
+    let mut cols: Vec<usize> = Vec::new();
+    if all_phi {
+        cols.extend(0..ph.len());
+    } else {
+        let dphi = m / (theta - m).to_radians().sin();
+        let a = crate::lighting::wrap_deg(phi - dphi);
+        let span = 2.0 * dphi;
+        // The column at or below `a` (cyclically), then every column up to
+        // and including the first at or beyond a + span.
+        let kp = ph.partition_point(|&p| p <= a);
+        let j0 = if kp == 0 { ph.len() - 1 } else { kp - 1 };
+        for step in 0..=ph.len() {
+            let j = (j0 + step) % ph.len();
+            cols.push(j);
+            // Unwrapped angle of column j relative to `a`.
+            let rel = (ph[j] - a).rem_euclid(360.0);
+            if step > 0 && rel >= span {
+                break;
+            }
+        }
+    }
+    for i in i0..=i1.max(i0) {
+        for &j in &cols {
+            if let Some(s) = need.get_mut(g.index(i, j)) {
+                *s = true;
+            }
+        }
+    }
 }
 
 /// The CPU reference renderer (stateless; planes live in the texture).
@@ -463,5 +785,154 @@ mod tests {
             c.uv
         );
         assert!(gb.frags[0].is_none(), "corner covered");
+    }
+
+    /// The situations the full-resolution frame reaches (what the CPU
+    /// renderer loads, margin 0) that `needed_for_frame` leaves out.
+    fn missed_by_needed_for_frame(
+        mesh: &Mesh,
+        camera: Camera,
+        side: u32,
+        table: &crate::lighting::SituationTable,
+        lights: &LightSet,
+    ) -> (Vec<usize>, bool, usize, usize) {
+        let interp = table.interpolation().expect("grid");
+        let clip = camera.clip_from_world(mesh.bounds(), 1.0);
+        let offset = (1.0, 0.0);
+        let gb = rasterize(mesh, clip, side, side);
+        let (exact, exact_pole) = needed_situations(&gb, interp, &lights.lights, offset, 0.0);
+        let (fast, fast_pole) =
+            needed_for_frame(mesh, clip, side, side, interp, &lights.lights, offset);
+        let missed: Vec<usize> = exact
+            .iter()
+            .copied()
+            .filter(|k| !fast.contains(k))
+            .collect();
+        (missed, exact_pole && !fast_pole, fast.len(), exact.len())
+    }
+
+    #[test]
+    fn needed_for_frame_covers_every_situation_the_full_frame_reaches() {
+        // The bench's sphere (render knob): the quick profile's 10 × 8 grid,
+        // 512² frames; and more lights, cameras and meshes.
+        let profile = crate::profile::Profile::builtin("quick").expect("quick profile");
+        let (table, _) = profile.situation_table();
+        let (wm, hm) = (12.8f32, 12.8f32);
+        let orbit = |azimuth_deg, elevation_deg| Camera::Orbit {
+            azimuth_deg,
+            elevation_deg,
+            distance_mm: 0.0,
+        };
+        let sphere = Mesh::sphere(0.5 * wm.max(hm), 96, 48);
+        let cylinder = Mesh::cylinder(0.4 * wm, hm, 64);
+        let plane = Mesh::plane(wm, hm);
+        let cases: Vec<(&str, &Mesh, Camera, LightSet)> = vec![
+            (
+                "sphere",
+                &sphere,
+                orbit(20.0, 35.0),
+                LightSet::directional(60.0, 30.0),
+            ),
+            (
+                "sphere",
+                &sphere,
+                orbit(0.0, 90.0),
+                LightSet::directional(60.0, 30.0),
+            ),
+            (
+                "sphere",
+                &sphere,
+                orbit(200.0, 10.0),
+                LightSet::directional(5.0, 250.0),
+            ),
+            (
+                "sphere",
+                &sphere,
+                orbit(20.0, 35.0),
+                LightSet::directional(85.0, 300.0),
+            ),
+            (
+                "cylinder",
+                &cylinder,
+                orbit(30.0, 20.0),
+                LightSet::directional(45.0, 120.0),
+            ),
+            (
+                "plane",
+                &plane,
+                Camera::Top,
+                LightSet::directional(60.0, 30.0),
+            ),
+            (
+                "plane",
+                &plane,
+                orbit(40.0, 25.0),
+                LightSet::directional(30.0, 200.0),
+            ),
+        ];
+        let mut failures = Vec::new();
+        for (name, mesh, camera, lights) in &cases {
+            for side in [512, 300, 1000] {
+                let (missed, pole, n, exact) =
+                    missed_by_needed_for_frame(mesh, *camera, side, &table, lights);
+                eprintln!("{name} {camera:?} {side}²: needed {n}, reached {exact}");
+                // Not much more than needed: the point of the needed set.
+                if n > exact + exact / 4 + 4 {
+                    failures.push(format!(
+                        "{name} {camera:?} {side}²: needed set {n} for {exact} reached situations"
+                    ));
+                }
+                if !missed.is_empty() || pole {
+                    failures.push(format!(
+                        "{name} {camera:?} {:?} {side}²: situations {missed:?}{} reached but not in the needed set ({n} situations)",
+                        lights.lights,
+                        if pole { " and the pole plane" } else { "" }
+                    ));
+                }
+            }
+        }
+        assert!(failures.is_empty(), "{}", failures.join("\n"));
+    }
+
+    /// Run time of the needed set against the full-resolution one (numbers
+    /// only): `cargo test --lib render::cpu::tests::needed_set_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "measurement"]
+    fn needed_set_timing() {
+        let profile = crate::profile::Profile::builtin("quick").expect("quick profile");
+        let (table, _) = profile.situation_table();
+        let interp = table.interpolation().expect("grid");
+        let sphere = Mesh::sphere(6.4, 96, 48);
+        let camera = Camera::Orbit {
+            azimuth_deg: 20.0,
+            elevation_deg: 35.0,
+            distance_mm: 0.0,
+        };
+        let lights = LightSet::directional(60.0, 30.0);
+        let clip = camera.clip_from_world(sphere.bounds(), 1.0);
+        for side in [512u32, 2048] {
+            let t = Instant::now();
+            let fast = needed_for_frame(
+                &sphere,
+                clip,
+                side,
+                side,
+                interp,
+                &lights.lights,
+                (1.0, 0.0),
+            );
+            let fast_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let gb = rasterize(&sphere, clip, side, side);
+            let exact = needed_situations(&gb, interp, &lights.lights, (1.0, 0.0), 0.0);
+            let exact_s = t.elapsed().as_secs_f64();
+            eprintln!(
+                "{side}²: needed_for_frame {:.1} ms ({} situations), full resolution {:.1} ms ({})",
+                fast_s * 1e3,
+                fast.0.len(),
+                exact_s * 1e3,
+                exact.0.len()
+            );
+        }
     }
 }

@@ -453,7 +453,14 @@ fn scan_from(
             .map_err(|e| ScanEnd::Failed(format!("cannot create {}: {e}", dir.display())))?;
     }
     match build_abtf(&src, &build_options(profile), out) {
-        Ok(_) => Ok(()),
+        Ok(r) => {
+            // Samples stored clamped (e.g. above full scale): the operator
+            // should know, the inspection goes on.
+            if let Some(w) = r.warning() {
+                let _ = tx.send(JobMsg::Note(Level::Warn, format!("{part_id}: {w}")));
+            }
+            Ok(())
+        }
         Err(_) if cancel.load(Ordering::SeqCst) => Err(ScanEnd::Cancelled),
         Err(e) => Err(ScanEnd::Failed(format!("scan of {part_id}: {e}"))),
     }
