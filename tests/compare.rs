@@ -371,6 +371,114 @@ fn the_fused_pass_equals_the_reference_pass() {
     }
 }
 
+/// Coarse-to-fine: the fused fine pass (the kernel over the suspicious
+/// tile rows, masked to the tiles) gives what the plane-at-a-time fine pass
+/// gives: the same anomaly map bit for bit, defects, per-situation gains,
+/// counts and maxima, and the same tiles.
+#[test]
+fn the_fused_fine_pass_equals_the_reference_fine_pass() {
+    use abtf_inspect::inspect::planes::AzimuthCompensation;
+    let f = fixture();
+    let sample_of = |t: SampleType| {
+        scan_with(
+            f.dir.path(),
+            &f.profile,
+            &unique("fine"),
+            43,
+            &[
+                "scratch:x=60,y=50,length=40,angle=30,width=1.5",
+                "dent:x=30,y=95",
+            ],
+            t,
+        )
+        .0
+    };
+    let (f32_sample, f16_sample) = (sample_of(SampleType::F32), sample_of(SampleType::F16));
+    poke_f32(&f32_sample, &[(5, 61 + 50 * 128)], f32::NAN);
+    for (sample, azimuth) in [
+        (&f32_sample, AzimuthCompensation::OutsideGolden),
+        (&f32_sample, AzimuthCompensation::Fixed(7.0)),
+        (&f16_sample, AzimuthCompensation::Fixed(7.0)),
+    ] {
+        let mut results = Vec::new();
+        for reference in [false, true] {
+            let mut opts = CompareOptions::from_profile(&f.profile);
+            opts.azimuth = azimuth;
+            opts.coarse_to_fine = Some(true);
+            opts.reference_pass = reference;
+            let out = f.dir.path().join(unique("fine"));
+            results.push(compare(&f.golden, sample, &f.profile, &out, &opts).unwrap());
+        }
+        let (a, b) = (&results[0], &results[1]);
+        let what = format!("{azimuth:?}, {}", sample.display());
+        let (ta, tb) = (
+            a.selection.coarse.as_ref().expect("tiles"),
+            b.selection.coarse.as_ref().expect("tiles"),
+        );
+        assert!(ta.pixels > 0, "{what}: no suspicious tile");
+        assert_eq!(
+            (ta.suspicious_tiles, ta.pixels),
+            (tb.suspicious_tiles, tb.pixels),
+            "{what}: tiles"
+        );
+        let bits = |r: &CompareResult| {
+            r.anomaly
+                .data
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert!(bits(a) == bits(b), "{what}: anomaly maps differ");
+        assert_eq!(a.defects.len(), b.defects.len(), "{what}: defects");
+        for (x, y) in a.defects.iter().zip(&b.defects) {
+            assert_eq!(
+                (x.x, x.y, x.width, x.height, x.area_px, x.class),
+                (y.x, y.y, y.width, y.height, y.area_px, y.class),
+                "{what}: defect {}",
+                x.id
+            );
+        }
+        for (i, (x, y)) in a.situations.iter().zip(&b.situations).enumerate() {
+            let (x, y) = (&x.score, &y.score);
+            assert_eq!(x.pass, y.pass, "{what}: situation {i} pass");
+            assert_eq!(
+                x.gain.to_bits(),
+                y.gain.to_bits(),
+                "{what}: situation {i} gain"
+            );
+            assert_eq!(
+                (
+                    x.scored_px,
+                    x.outside_px,
+                    x.non_finite_px,
+                    x.saturated_px,
+                    x.dark_px
+                ),
+                (
+                    y.scored_px,
+                    y.outside_px,
+                    y.non_finite_px,
+                    y.saturated_px,
+                    y.dark_px
+                ),
+                "{what}: situation {i} counts"
+            );
+            assert_eq!(
+                x.max_score.to_bits(),
+                y.max_score.to_bits(),
+                "{what}: situation {i}"
+            );
+            assert!(
+                (x.sum_score - y.sum_score).abs() <= 1e-9 * y.sum_score.abs().max(1.0),
+                "{what}: situation {i} sum {} vs {}",
+                x.sum_score,
+                y.sum_score
+            );
+        }
+        assert_eq!(a.unreliable, b.unreliable, "{what}: unreliable counts");
+    }
+}
+
 #[test]
 fn a_good_part_passes_with_no_defects() {
     let (sample, _) = scan("good", 31, &[]);
@@ -1752,6 +1860,8 @@ fn skip_table() {
         let mut times = Vec::new();
         let (mut found, mut pos, mut neg) = (0, Vec::new(), Vec::new());
         let mut scored = 0;
+        // Coarse-to-fine: suspicious tiles and fine-pass seconds per part.
+        let mut tiles: Vec<(usize, usize, f64)> = Vec::new();
         for (k, (p, truth)) in damaged.iter().enumerate() {
             let t = std::time::Instant::now();
             let r = compare(
@@ -1763,6 +1873,12 @@ fn skip_table() {
             )
             .unwrap();
             times.push(t.elapsed().as_secs_f64());
+            tiles.extend(
+                r.selection
+                    .coarse
+                    .as_ref()
+                    .map(|c| (c.suspicious_tiles, c.tiles, c.fine_s)),
+            );
             scored = r.selection.full + r.selection.tiles;
             if r.defects.iter().any(|d| overlap(&r, truth, d.id, 1) > 0.3) {
                 found += 1;
@@ -1795,11 +1911,30 @@ fn skip_table() {
             )
             .unwrap();
             times.push(t.elapsed().as_secs_f64());
+            tiles.extend(
+                r.selection
+                    .coarse
+                    .as_ref()
+                    .map(|c| (c.suspicious_tiles, c.tiles, c.fine_s)),
+            );
             false_defects += r.defects.len();
             rejects += usize::from(r.verdict == Verdict::Fail);
             neg.extend_from_slice(&r.anomaly.data);
         }
         times.sort_by(f64::total_cmp);
+        if !tiles.is_empty() {
+            let mut frac: Vec<f64> = tiles.iter().map(|t| t.0 as f64 / t.1 as f64).collect();
+            let mut fine: Vec<f64> = tiles.iter().map(|t| t.2).collect();
+            frac.sort_by(f64::total_cmp);
+            fine.sort_by(f64::total_cmp);
+            eprintln!(
+                "  {label}: suspicious tiles median {:.1} % (range {:.1}-{:.1} %), fine pass median {:.3} s",
+                100.0 * frac[frac.len() / 2],
+                100.0 * frac[0],
+                100.0 * frac[frac.len() - 1],
+                fine[fine.len() / 2]
+            );
+        }
         let auc = abtf_inspect::eval::metrics::auroc(&pos, &neg).unwrap_or(f64::NAN);
         eprintln!(
             "| {label} | {scored} of {n} | {:.3} | {}/{} | {:.2} | {}/{} | {:.4} |",
@@ -1814,37 +1949,138 @@ fn skip_table() {
     }
 }
 
-/// Registration accuracy on the virtual rig, per material, for
-/// representations of the registration image (diagnostic):
+/// Registration accuracy on the virtual rig, per material, for several
+/// registration images at once (diagnostic; the quick, asserted check is
+/// `registration_is_within_a_tenth_of_a_pixel_on_brushed_steel`):
 /// `cargo test --release --test compare registration_accuracy -- --ignored --nocapture`.
+/// Environment: `REG_PROFILE` (quick), `REG_MATERIALS` (brushed-steel),
+/// `REG_PARTS` (8), `REG_SHIFT` (placement shift, px; 8 as in issue 3),
+/// `REG_ROTATION` (placement rotation, degrees; 3).
 #[test]
 #[ignore = "measurement: scans parts"]
 fn registration_accuracy() {
     use abtf_inspect::eval::abtf_from_part;
-    use abtf_inspect::golden::registration_image;
+    use abtf_inspect::inspect::planes::{RegistrationImage, registration_image_checked_with};
     use abtf_inspect::inspect::{RegisterOptions, register};
+    let env_f = |k: &str, d: f64| -> f64 {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(d)
+    };
     let name = std::env::var("REG_PROFILE").unwrap_or_else(|_| "quick".into());
     let materials = std::env::var("REG_MATERIALS").unwrap_or_else(|_| "brushed-steel".into());
-    let n: u64 = std::env::var("REG_PARTS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(8);
+    let n = env_f("REG_PARTS", 8.0) as u64;
+    // Registration images built here from the planes: each plane divided by
+    // its mean, then averaged over the situations whose θ lies in [lo, hi).
+    let band = |r: &AbtfReader, lo: f64, hi: f64| -> abtf_inspect::image_buf::ImageF32 {
+        let table = r.header().situations.situations().to_vec();
+        let spp = r.samples_per_plane();
+        let mut acc = vec![0f64; spp];
+        let mut k = 0;
+        for (i, s) in table.iter().enumerate() {
+            if s.theta_deg >= lo && s.theta_deg < hi {
+                let v = r.plane_f32(i).unwrap();
+                let m = v.iter().map(|&x| f64::from(x)).sum::<f64>() / spp as f64;
+                for (a, x) in acc.iter_mut().zip(v) {
+                    *a += f64::from(x) / m.max(1e-12);
+                }
+                k += 1;
+            }
+        }
+        abtf_inspect::image_buf::ImageF32 {
+            width: r.header().width,
+            height: r.header().height,
+            channels: 1,
+            data: acc.iter().map(|&a| (a / k.max(1) as f64) as f32).collect(),
+        }
+    };
+    type ImgFn<'a> = Box<dyn Fn(&AbtfReader) -> abtf_inspect::image_buf::ImageF32 + 'a>;
+    let variants: Vec<(&str, ImgFn<'_>)> = vec![
+        (
+            "mean",
+            Box::new(|r: &AbtfReader| {
+                registration_image_checked_with(r, RegistrationImage::Mean)
+                    .unwrap()
+                    .0
+            }),
+        ),
+        (
+            "normalized-mean",
+            Box::new(|r: &AbtfReader| {
+                registration_image_checked_with(r, RegistrationImage::NormalizedMean)
+                    .unwrap()
+                    .0
+            }),
+        ),
+        (
+            "normalized-mid-theta",
+            Box::new(|r: &AbtfReader| {
+                registration_image_checked_with(r, RegistrationImage::NormalizedMidTheta)
+                    .unwrap()
+                    .0
+            }),
+        ),
+        ("theta<30", Box::new(|r: &AbtfReader| band(r, 0.0, 30.0))),
+        (
+            "30<=theta<60",
+            Box::new(|r: &AbtfReader| band(r, 30.0, 60.0)),
+        ),
+        ("theta>=20", Box::new(|r: &AbtfReader| band(r, 20.0, 90.0))),
+        ("theta>=30", Box::new(|r: &AbtfReader| band(r, 30.0, 90.0))),
+        ("theta>=60", Box::new(|r: &AbtfReader| band(r, 60.0, 90.0))),
+        ("norm+grad", Box::new(|r: &AbtfReader| band(r, 0.0, 90.0))),
+        ("norm+log", Box::new(|r: &AbtfReader| band(r, 0.0, 90.0))),
+    ];
+    let representation = |vname: &str| match vname {
+        "norm+grad" => abtf_inspect::inspect::Representation::GradientMagnitude,
+        "norm+log" => abtf_inspect::inspect::Representation::LogIntensity,
+        _ => abtf_inspect::inspect::Representation::Intensity,
+    };
     for material in materials.split(',') {
         let mut profile = Profile::builtin(&name).unwrap();
         profile.sim.material = material.into();
+        profile.sim.placement_shift_px = env_f("REG_SHIFT", 8.0);
+        profile.sim.placement_rotation_deg = env_f("REG_ROTATION", 3.0);
         let dir = tempfile::tempdir().unwrap();
         let (w, h) = (profile.rig.roi.width, profile.rig.roi.height);
-        let (ref_path, ref_rig) = scan_with(
-            dir.path(),
-            &profile,
-            "ref",
-            7,
-            &[],
-            profile.acquisition.sample_type,
-        );
+        let (ref_path, ref_rig) = match std::env::var("REG_REF") {
+            // The reference placed at "dx,dy,rotation" (e.g. a corner of the
+            // tolerance, so that samples lie up to twice it away).
+            Ok(v) => {
+                let p: Vec<f64> = v.split(',').map(|x| x.trim().parse().unwrap()).collect();
+                let rig = SimRig::new(&profile, "ref", 7, Vec::new())
+                    .unwrap()
+                    .with_placement(abtf_inspect::rig::sim::Placement {
+                        dx_px: p[0],
+                        dy_px: p[1],
+                        rotation_deg: p[2],
+                    });
+                let out = dir.path().join("ref.abtf");
+                let bo = BuildOptions {
+                    sample_type: profile.acquisition.sample_type,
+                    resample: profile.acquisition.resample,
+                    profile_name: profile.name.clone(),
+                    ..BuildOptions::default()
+                };
+                build_abtf(&rig, &bo, &out).unwrap();
+                (out, rig)
+            }
+            Err(_) => scan_with(
+                dir.path(),
+                &profile,
+                "ref",
+                7,
+                &[],
+                profile.acquisition.sample_type,
+            ),
+        };
         let ref_map = abtf_from_part(&ref_rig, w, h);
+        let ref_reader = AbtfReader::open(&ref_path).unwrap();
+        let ref_imgs: Vec<_> = variants.iter().map(|(_, f)| f(&ref_reader)).collect();
         let opts = RegisterOptions::for_profile(&profile);
-        let mut errs = Vec::new();
+        // Per variant: (true rotation, rotation error, dx error, dy error).
+        let mut errs: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); variants.len()];
         for k in 0..n {
             let (p, rig) = scan_with(
                 dir.path(),
@@ -1855,84 +2091,117 @@ fn registration_accuracy() {
                 profile.acquisition.sample_type,
             );
             let truth = ref_map.compose(&abtf_from_part(&rig, w, h).inverse());
-            let variant = std::env::var("REG_VARIANT").unwrap_or_default();
-            let img_of = |path: &Path| -> abtf_inspect::image_buf::ImageF32 {
-                let r = AbtfReader::open(path).unwrap();
-                if variant.is_empty() || variant == "grad" {
-                    return registration_image(&r).unwrap();
-                }
-                let table = r.header().situations.situations().to_vec();
-                if variant == "norm" {
-                    // Each plane divided by its mean before averaging.
-                    let spp = r.samples_per_plane();
-                    let mut acc = vec![0f64; spp];
-                    for i in 0..table.len() {
-                        let v = r.plane_f32(i).unwrap();
-                        let m = v.iter().map(|&x| f64::from(x)).sum::<f64>() / spp as f64;
-                        for (a, x) in acc.iter_mut().zip(v) {
-                            *a += f64::from(x) / m.max(1e-9);
-                        }
+            let reader = AbtfReader::open(&p).unwrap();
+            for (vi, (vname, f)) in variants.iter().enumerate() {
+                let img = f(&reader);
+                let mut o = opts.clone();
+                o.representation = representation(vname);
+                match register(&ref_imgs[vi], &img, &o) {
+                    Ok(r) => {
+                        let g = r.golden_from_sample;
+                        errs[vi].push((
+                            truth.rotation_deg,
+                            g.rotation_deg - truth.rotation_deg,
+                            g.dx_px - truth.dx_px,
+                            g.dy_px - truth.dy_px,
+                        ));
                     }
-                    return abtf_inspect::image_buf::ImageF32 {
-                        width: r.header().width,
-                        height: r.header().height,
-                        channels: 1,
-                        data: acc
-                            .iter()
-                            .map(|&a| (a / table.len() as f64) as f32)
-                            .collect(),
-                    };
+                    Err(e) => eprintln!("{material} {vname} part {k}: {e}"),
                 }
-                let (lo, hi): (f64, f64) = match variant.as_str() {
-                    "low" => (0.0, 30.0),
-                    "mid" => (30.0, 60.0),
-                    "high" => (60.0, 90.0),
-                    _ => (0.0, 90.0),
-                };
-                let spp = r.samples_per_plane();
-                let mut acc = vec![0f64; spp];
-                let mut k = 0;
-                for (i, s) in table.iter().enumerate() {
-                    if s.theta_deg >= lo && s.theta_deg < hi {
-                        let v = r.plane_f32(i).unwrap();
-                        for (a, x) in acc.iter_mut().zip(v) {
-                            *a += f64::from(x);
-                        }
-                        k += 1;
-                    }
-                }
-                abtf_inspect::image_buf::ImageF32 {
-                    width: r.header().width,
-                    height: r.header().height,
-                    channels: 1,
-                    data: acc.iter().map(|&a| (a / k as f64) as f32).collect(),
-                }
-            };
-            let ref_img = img_of(&ref_path);
-            let img = img_of(&p);
-            let mut o = opts.clone();
-            if variant == "grad" {
-                o.representation = abtf_inspect::inspect::Representation::GradientMagnitude;
             }
-            let r = register(&ref_img, &img, &o).unwrap();
-            let g = r.golden_from_sample;
-            errs.push((
-                truth.rotation_deg,
-                g.rotation_deg - truth.rotation_deg,
-                g.dx_px - truth.dx_px,
-                g.dy_px - truth.dy_px,
-            ));
         }
-        for e in &errs {
+        for (vi, (vname, _)) in variants.iter().enumerate() {
+            for e in &errs[vi] {
+                eprintln!(
+                    "{material} {vname}: true rotation {:+.3}: error rotation {:+.4} deg, dx {:+.3}, dy {:+.3} px",
+                    e.0, e.1, e.2, e.3
+                );
+            }
+        }
+        for (vi, (vname, _)) in variants.iter().enumerate() {
+            let worst = errs[vi].iter().map(|e| e.1.abs()).fold(0.0, f64::max);
+            let worst_px = errs[vi].iter().map(|e| e.2.hypot(e.3)).fold(0.0, f64::max);
             eprintln!(
-                "{material}: true rotation {:+.3}: error rotation {:+.4} deg, dx {:+.3}, dy {:+.3} px",
-                e.0, e.1, e.2, e.3
+                "{material} {vname:>16}: {} of {n} registered, worst rotation error {worst:.4} deg, worst shift error {worst_px:.3} px",
+                errs[vi].len()
             );
         }
-        let worst = errs.iter().map(|e| e.1.abs()).fold(0.0, f64::max);
-        let worst_px = errs.iter().map(|e| e.2.hypot(e.3)).fold(0.0, f64::max);
-        eprintln!(
-            "{material}: worst rotation error {worst:.4} deg, worst shift error {worst_px:.3} px"
+    }
+}
+
+/// Issue 3, item 2: on the virtual rig with placement errors up to ±8 px
+/// and ±3°, `compare` recovers the transform within 0.1 px and 0.05°.
+/// Brushed steel (anisotropic, stripes along +u: the shift along them is
+/// the weakly pinned one). The reference lies where it should and the
+/// samples at the corners of the tolerance and in between; the truth is
+/// the sim's placement (`eval::abtf_from_part`). (With the reference at one
+/// corner and a sample at the opposite one, 16 px and 6° apart, brushed
+/// steel reaches 0.07°: `registration_accuracy` with `REG_REF=-8,8,-3`.)
+#[test]
+fn registration_is_within_a_tenth_of_a_pixel_on_brushed_steel() {
+    use abtf_inspect::eval::abtf_from_part;
+    use abtf_inspect::rig::sim::Placement;
+    let mut profile = quick();
+    profile.sim.material = "brushed-steel".into();
+    profile.sim.placement_shift_px = 8.0;
+    profile.sim.placement_rotation_deg = 3.0;
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (profile.rig.roi.width, profile.rig.roi.height);
+    let place = |dx_px, dy_px, rotation_deg| Placement {
+        dx_px,
+        dy_px,
+        rotation_deg,
+    };
+    let scan_placed = |id: &str, seed: u64, p: Placement| -> (PathBuf, SimRig) {
+        let rig = SimRig::new(&profile, id, seed, Vec::new())
+            .unwrap()
+            .with_placement(p);
+        let out = dir.path().join(format!("{id}.abtf"));
+        let bo = BuildOptions {
+            sample_type: profile.acquisition.sample_type,
+            resample: profile.acquisition.resample,
+            profile_name: profile.name.clone(),
+            ..BuildOptions::default()
+        };
+        build_abtf(&rig, &bo, &out).unwrap();
+        (out, rig)
+    };
+    let (ref_path, ref_rig) = scan_placed("ref", 11, place(0.0, 0.0, 0.0));
+    let ref_map = abtf_from_part(&ref_rig, w, h);
+    let golden = dir.path().join("golden");
+    let mut go = GoldenOptions::from_profile(&profile);
+    go.register = CompareOptions::from_profile(&profile).register;
+    build_golden(&[ref_path], &golden, &go).unwrap();
+    let opts = CompareOptions::from_profile(&profile);
+    let mut report = Vec::new();
+    for (k, p) in [
+        place(8.0, -8.0, 3.0),
+        place(-8.0, 8.0, -3.0),
+        place(8.0, 8.0, -3.0),
+        place(-8.0, -8.0, 3.0),
+        place(3.0, -5.0, 1.5),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (path, rig) = scan_placed(&format!("s{k}"), 20 + k as u64, p);
+        let truth = ref_map.compose(&abtf_from_part(&rig, w, h).inverse());
+        let out = dir.path().join(format!("s{k}-compare"));
+        let r = compare(&golden, &path, &profile, &out, &opts)
+            .unwrap_or_else(|e| panic!("part {k} ({p:?}): {e}"));
+        let g = r.registration.golden_from_sample;
+        let (ex, ey) = (g.dx_px - truth.dx_px, g.dy_px - truth.dy_px);
+        let er = g.rotation_deg - truth.rotation_deg;
+        report.push(format!(
+            "part {k}: true dx {:+.2} dy {:+.2} rot {:+.3}; error dx {ex:+.3} dy {ey:+.3} px, rot {er:+.4} deg",
+            truth.dx_px, truth.dy_px, truth.rotation_deg
+        ));
+        assert!(
+            ex.hypot(ey) <= 0.1 && er.abs() <= 0.05,
+            "part {k}: registration error dx {ex:+.3} dy {ey:+.3} px (|e| {:.3}, bound 0.1), rotation {er:+.4} deg (bound 0.05)\n{}",
+            ex.hypot(ey),
+            report.join("\n")
         );
     }
+    eprintln!("{}", report.join("\n"));
 }

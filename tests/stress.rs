@@ -105,7 +105,6 @@ fn near_zero_spreads() {
 /// `cargo test --test stress -- --ignored` once the scores are clamped (or
 /// the stored spread floored) to check the fix.
 #[test]
-#[ignore = "known issue: a subnormal stored spread gives infinite scores (inspect::deviation)"]
 fn a_tiny_stored_spread_gives_finite_scores() {
     let (_keep, dir) = scratch("tiny-spread");
     let o = stress::near_zero_spread(&dir);

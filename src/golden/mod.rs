@@ -68,7 +68,8 @@ pub struct GoldenOptions {
     /// textile (`docs/golden-format.md`).
     pub azimuth: AzimuthCompensation,
     /// The image parts are registered on; an extension uses the model's
-    /// own. Default: [`RegistrationImage::NormalizedMean`] (see there why).
+    /// own. Default: [`RegistrationImage::NormalizedMidTheta`] (see there
+    /// why; session 3 before it: `NormalizedMean`).
     pub registration_image: RegistrationImage,
     /// [`build_golden`]: replace a golden model already at the output path
     /// (atomically) instead of refusing. Never replaces anything that is not
@@ -98,7 +99,7 @@ impl GoldenOptions {
             resample: Resample::Bilinear,
             register: RegisterOptions::default(),
             azimuth: AzimuthCompensation::Off,
-            registration_image: RegistrationImage::NormalizedMean,
+            registration_image: RegistrationImage::NormalizedMidTheta,
             replace: false,
             cancel: None,
         }

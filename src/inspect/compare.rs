@@ -38,8 +38,8 @@ use super::deviation::{
     PixelAccum, PointTaps, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel, pixel_z,
     score_plane,
 };
-use super::fused::{MonoPass, first_pass_mono, golden_plane, stored_f32};
-use super::normalize::{estimate_gain, estimate_gain_frame};
+use super::fused::{MonoPass, fine_pass_mono, first_pass_mono, golden_plane, stored_f32};
+use super::normalize::{GainRows, estimate_gain, estimate_gain_frame};
 use super::output::{self, SummaryContext};
 use super::planes::{
     AzimuthBlend, AzimuthCompensation, AzimuthSummary, AzimuthValue, PlaneCache, PlaneView, Recipe,
@@ -87,6 +87,14 @@ pub const COARSE_MIN_AREA_FRACTION: f64 = 0.25;
 pub const EDGE_MARGIN_PX: f64 = 3.0;
 /// Side of a coarse-to-fine tile, pixels.
 pub const TILE_PX: u32 = 16;
+/// Tiles of margin around a suspicious tile that the fine pass scores too.
+/// 0: the first pass's score exists at every pixel, so a defect across a
+/// tile border makes both tiles hot by itself. Measured on the skip table
+/// (default profile, brushed steel, 8 damaged + 4 good parts): one tile of
+/// margin flagged 21.5 % of the tiles (median; fine pass 0.117 s), none
+/// 5.1 % (0.064 s), with the same recall (8/8), false defects (0) and pixel
+/// AUROC (0.9995).
+pub const COARSE_MARGIN_TILES: usize = 0;
 /// Pixels sampled per situation for the gain in the fine pass.
 const FINE_GAIN_SAMPLES: usize = 4096;
 
@@ -539,8 +547,33 @@ pub fn compare(
             2
         };
         let suspicious = suspicious_pixels(&acc, width, height, inside, coarse_threshold, min_hot);
-        let (fine_acc, fine_stats) =
-            score_sparse(&ctx, &plan.tiles, &suspicious.pixels, rank, &cancelled)?;
+        let (fine_acc, fine_stats) = if fused_pass {
+            // The first pass's fused kernel over the suspicious tile rows.
+            let mut mask = vec![false; pixels];
+            for &p in &suspicious.pixels {
+                mask[p as usize] = true;
+            }
+            let pass = MonoPass {
+                reader: &reader,
+                golden: &golden,
+                wmap: &wmap,
+                blend: &blend,
+                envelope,
+                lim: &lim,
+                low,
+                bad_per_plane: &bad_per_plane,
+            };
+            fine_pass_mono(
+                &pass,
+                &in_blend_order(&blend, &plan.tiles),
+                fine_gain_rows(width as usize, height as usize, 1),
+                &mask,
+                TILE_PX as usize,
+                &cancelled,
+            )?
+        } else {
+            score_sparse(&ctx, &plan.tiles, &suspicious.pixels, rank, &cancelled)?
+        };
         acc.merge(&fine_acc);
         for (i, st) in fine_stats {
             stats[i] = st;
@@ -813,8 +846,8 @@ impl ScorePlan {
 }
 
 /// The pixels of the tiles where the first pass's score reaches
-/// `threshold`, with one tile of margin (a defect at a tile border), inside
-/// the sample only.
+/// `threshold`, with [`COARSE_MARGIN_TILES`] of margin, inside the sample
+/// only.
 struct Suspicious {
     tiles: usize,
     flagged: usize,
@@ -843,8 +876,9 @@ fn suspicious_pixels(
     for ty in 0..th {
         for tx in 0..tw {
             if hot[ty * tw + tx] {
-                for y in ty.saturating_sub(1)..(ty + 2).min(th) {
-                    for x in tx.saturating_sub(1)..(tx + 2).min(tw) {
+                let mg = COARSE_MARGIN_TILES;
+                for y in ty.saturating_sub(mg)..(ty + 1 + mg).min(th) {
+                    for x in tx.saturating_sub(mg)..(tx + 1 + mg).min(tw) {
                         flagged[y * tw + x] = true;
                     }
                 }
@@ -915,6 +949,35 @@ impl DecodedPlanes {
     }
 }
 
+/// The fine pass's gain sample: whole rows (a row is what the vectorized
+/// warp produces) holding at most about [`FINE_GAIN_SAMPLES`] values, every
+/// `col_step`-th pixel of a row wider than that.
+fn fine_gain_rows(width: usize, height: usize, channels: usize) -> GainRows {
+    let per_row = (width * channels.max(1)).max(1);
+    let col_step = per_row.div_ceil(FINE_GAIN_SAMPLES).max(1);
+    let rows = (FINE_GAIN_SAMPLES / per_row.div_ceil(col_step)).max(1);
+    GainRows {
+        width,
+        height,
+        step: height.div_ceil(rows).max(1),
+        col_step,
+    }
+}
+
+/// The situations of `situations` in the blend's order (a worker's
+/// consecutive situations then share sample planes).
+fn in_blend_order(blend: &AzimuthBlend, situations: &[usize]) -> Vec<usize> {
+    let mut rank_of = vec![usize::MAX; blend.len()];
+    for (k, &i) in blend.order().iter().enumerate() {
+        if let Some(r) = rank_of.get_mut(i) {
+            *r = k;
+        }
+    }
+    let mut out = situations.to_vec();
+    out.sort_by_key(|&i| rank_of.get(i).copied().unwrap_or(usize::MAX));
+    out
+}
+
 /// Score `situations` at `pixels` only (the fine pass of coarse-to-fine):
 /// the first pass's arithmetic per pixel, read sample by sample from the
 /// stored bytes, with each situation's gain estimated from a sparse sample
@@ -933,22 +996,14 @@ fn score_sparse(
     let spp = n_px * ch;
     // In the blend's order, so that a worker's consecutive situations share
     // decoded planes.
-    let mut situations = situations.to_vec();
-    let rank_of: Vec<usize> = {
-        let mut r = vec![0; ctx.blend.len()];
-        for (k, &i) in ctx.blend.order().iter().enumerate() {
-            r[i] = k;
-        }
-        r
-    };
-    situations.sort_by_key(|&i| rank_of.get(i).copied().unwrap_or(usize::MAX));
+    let situations = in_blend_order(ctx.blend, situations);
     let situations = &situations[..];
-    // Gain sample positions: inside pixels on a stride.
-    let inside: Vec<u32> = (0..n_px as u32)
-        .filter(|&p| ctx.wmap.inside()[p as usize])
+    // Pixels outside the sample enter as invalid (NaN), as in the fused
+    // fine pass.
+    let gain_px: Vec<u32> = fine_gain_rows(w, h.height as usize, ch)
+        .pixels()
+        .map(|p| p as u32)
         .collect();
-    let stride = inside.len().div_ceil(FINE_GAIN_SAMPLES).max(1);
-    let gain_px: Vec<u32> = inside.iter().copied().step_by(stride).collect();
     let threads = rayon::current_num_threads().max(1);
     let chunk = situations
         .len()
@@ -1081,6 +1136,10 @@ fn score_sparse(
     }
     Ok((acc, stats))
 }
+
+/// A defect pixel of the second pass: its index, offset from the centroid
+/// (y up) and its taps in the sample (`None`: outside).
+type DefectPixel = (usize, [f64; 2], Option<PointTaps>);
 
 fn angle_diff_deg(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(360.0);
@@ -1331,7 +1390,7 @@ fn angular_responses(
     let pw = PointWarp::new(gfs, h.width, h.height, method);
     // Per defect pixel: index, offset from the centroid (y up) and its taps
     // in the sample (None: outside), computed once for every situation.
-    let geo: Vec<Vec<(usize, [f64; 2], Option<PointTaps>)>> = regions
+    let geo: Vec<Vec<DefectPixel>> = regions
         .iter()
         .map(|r| {
             r.pixels
@@ -1360,7 +1419,7 @@ fn angular_responses(
     uniq.sort_unstable();
     uniq.dedup();
     let slot = |i: u32| uniq.binary_search(&i).unwrap_or(0) as u32;
-    let geo: Vec<Vec<(usize, [f64; 2], Option<PointTaps>)>> = geo
+    let geo: Vec<Vec<DefectPixel>> = geo
         .into_iter()
         .map(|px| {
             px.into_iter()

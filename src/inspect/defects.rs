@@ -114,6 +114,21 @@ pub const STAIN_MIN_ACTIVE: f64 = 0.35;
 /// situations of the smallest θ at least this fraction of the low threshold.
 pub const STAIN_MIN_ZENITH: f64 = 0.5;
 
+/// A region of the low-threshold mask without a seed above the high
+/// threshold is still a defect when at least this many of its pixels have
+/// their whole 3×3 neighbourhood above the low threshold (its *core*): a
+/// faint fault that is *extended* (a thin coating fault on textile, a light
+/// stain) is as sure as a bright one, because noise does not keep nine
+/// neighbouring pixels above the low threshold together. Measured on the
+/// virtual rig (`abtf-inspect eval`, quick profile, 60 good parts of three
+/// materials): no good part has a single core pixel (the largest unseeded
+/// low regions are 1-3 px wide lines along the frame edge and specks of
+/// ≤ 8 px), while faint coating faults on woven textile (peaks 4.8-6.0,
+/// below `threshold_high` 6) have cores of 29-44 px when mild and 100-400 px
+/// when moderate. A line needs to be 3 px wide and 18 px long, clean, to
+/// reach 16; the edge lines seen on good parts are ragged and narrower.
+pub const EXTENDED_MIN_CORE_PX: usize = 16;
+
 /// One connected region of the defect mask, in golden ABTF pixels.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Region {
@@ -215,7 +230,9 @@ fn label_regions(mask: &GrayImage) -> image::ImageBuffer<Luma<u32>, Vec<u32>> {
 
 /// Hysteresis, closing, components and the area filter (module docs).
 /// `score` is row-major `width × height`; regions smaller than
-/// `min_area_px` pixels are dropped (and cleared from the mask).
+/// `min_area_px` pixels are dropped (and cleared from the mask). A region
+/// of the low mask is kept when it holds a pixel above `high` or at least
+/// [`EXTENDED_MIN_CORE_PX`] core pixels (3×3 neighbourhood above `low`).
 pub fn segment(
     score: &[f32],
     width: u32,
@@ -240,6 +257,21 @@ pub fn segment(
         if s > high {
             seeded[l[0] as usize] = true;
         }
+    }
+    // Extended faint regions: count each label's core pixels (every pixel
+    // of the 3×3 neighbourhood inside the image and above `low`).
+    let h = height as usize;
+    let mut core = vec![0usize; n_labels + 1];
+    let over = |x: usize, y: usize| score[y * w + x] > low;
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            if (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| over(xx, yy))) {
+                core[labels.get_pixel(x as u32, y as u32)[0] as usize] += 1;
+            }
+        }
+    }
+    for (s, &c) in seeded.iter_mut().zip(&core) {
+        *s |= c >= EXTENDED_MIN_CORE_PX;
     }
     seeded[0] = false;
     let mut mask = GrayImage::from_fn(width, height, |x, y| {
@@ -451,6 +483,46 @@ mod tests {
         assert_eq!(seg.mask.get_pixel(30, 10)[0], 0, "unseeded blob");
         assert_eq!(seg.mask.get_pixel(10, 10)[0], 255);
         assert!(seg.mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
+    }
+
+    #[test]
+    fn an_extended_faint_region_is_a_defect_without_a_seed() {
+        // Below the high threshold everywhere: a faint disc of radius 5
+        // (core: pixels whose 3×3 neighbourhood is inside, about 50), a
+        // 3-px-wide faint line (core 1 px wide, 30 long), a shorter one
+        // (core 10) and a faint 3×3 speck (core 1).
+        let s = image(60, 40, |x, y| {
+            let d = ((x as f32 - 12.0).powi(2) + (y as f32 - 12.0).powi(2)).sqrt();
+            if d < 5.5
+                || ((10..42).contains(&x) && (30..33).contains(&y))
+                || ((46..58).contains(&x) && (20..23).contains(&y))
+                || (50..53).contains(&x) && (5..8).contains(&y)
+            {
+                4.0
+            } else {
+                0.5
+            }
+        });
+        let seg = segment(&s, 60, 40, 6.0, 3.0, 0, 2.0);
+        let cores: Vec<[f64; 2]> = seg.regions.iter().map(|r| r.centroid).collect();
+        assert_eq!(
+            seg.regions.len(),
+            2,
+            "disc and long line, not the short line or the speck: {cores:?}"
+        );
+        assert_eq!(seg.mask.get_pixel(50, 21)[0], 0, "short line (core 10 px)");
+        assert_eq!(seg.mask.get_pixel(12, 12)[0], 255, "disc centre");
+        assert_eq!(seg.mask.get_pixel(20, 31)[0], 255, "line (core 30 px)");
+        assert_eq!(seg.mask.get_pixel(51, 6)[0], 0, "speck (core 1 px)");
+        // A 2-px-wide line has no core at all, however long.
+        let thin = image(60, 10, |x, y| {
+            if (4..6).contains(&y) && x > 2 {
+                5.0
+            } else {
+                0.0
+            }
+        });
+        assert!(segment(&thin, 60, 10, 6.0, 3.0, 0, 2.0).regions.is_empty());
     }
 
     #[test]

@@ -226,6 +226,22 @@ pub struct ScoreLimits {
     pub dark: f32,
 }
 
+/// Largest |z| a comparison stores: a z beyond it (a stored spread far
+/// below the noise floor, such as a subnormal one in a patched
+/// `spread.abtf`, or a huge finite sample) is clamped to ±this, so that the
+/// anomaly map, the per-situation largest score and `summary.json` stay
+/// finite, and the per-pixel f32 sums of |z| over thousands of situations
+/// cannot overflow. Far above any threshold and above what `anomaly.png`
+/// holds (655.35): no real score reaches it.
+pub const MAX_ABS_Z: f32 = 1e6;
+
+/// `z` clamped into [−[`MAX_ABS_Z`], [`MAX_ABS_Z`]]; NaN stays NaN (it is
+/// never scored).
+#[inline(always)]
+pub fn clamp_z(z: f32) -> f32 {
+    z.clamp(-MAX_ABS_Z, MAX_ABS_Z)
+}
+
 /// The signed z of one pixel (all channels), or why it is not scored.
 /// `s`, `m`, `sd`: sample (warped, finite), golden mean and spread of the
 /// pixel's channels; `inv_gain` = 1 / gain.
@@ -251,7 +267,7 @@ pub fn pixel_z(
         if m < lim.dark || sd.is_nan() || sd <= 0.0 {
             continue;
         }
-        let z = (s * inv_gain - m) / sd;
+        let z = clamp_z((s * inv_gain - m) / sd);
         if s >= lim.saturated && z <= 0.0 {
             reason = Unscored::Saturated;
             continue;
@@ -587,7 +603,7 @@ fn score_plane_mono(
                 dark += 1;
                 continue;
             }
-            let z = (s * inv_gain - m) / sd;
+            let z = clamp_z((s * inv_gain - m) / sd);
             if s >= lim.saturated && z <= 0.0 {
                 saturated += 1;
                 continue;
@@ -645,7 +661,7 @@ fn score_plane_mono(
             dark += 1;
             continue;
         }
-        let z = (s * inv_gain - m) / sd;
+        let z = clamp_z((s * inv_gain - m) / sd);
         if s >= lim.saturated && z <= 0.0 {
             saturated += 1;
             continue;
@@ -855,6 +871,19 @@ mod tests {
 
     #[test]
     fn z_is_signed_and_gain_corrected() {
+        // A spread far below any noise floor: clamped, finite.
+        for sd in [1e-45f32, f32::MIN_POSITIVE] {
+            assert_eq!(
+                pixel_z(&[55.0], &[50.0], &[sd], 1.0, &LIM),
+                Ok(MAX_ABS_Z),
+                "sd {sd:e}"
+            );
+            assert_eq!(
+                pixel_z(&[45.0], &[50.0], &[sd], 1.0, &LIM),
+                Ok(-MAX_ABS_Z),
+                "sd {sd:e}"
+            );
+        }
         let z = pixel_z(&[55.0], &[50.0], &[1.0], 1.0, &LIM);
         assert_eq!(z, Ok(5.0));
         let z = pixel_z(&[55.0], &[50.0], &[1.0], 1.0 / 1.1, &LIM).unwrap();

@@ -20,10 +20,10 @@
 //! `situations.csv`, relative 1e-15) depend on the order.
 
 use super::compare::{CompareError, MAX_GAIN_FACTOR};
-use super::deviation::{PixelAccum, ScoreLimits, SituationScore};
+use super::deviation::{MAX_ABS_Z, PixelAccum, ScoreLimits, ScorePass, SituationScore, clamp_z};
 use super::normalize::{
-    GainEstimate, MAX_GAIN_SAMPLES, MIN_GAIN_SAMPLES, MIN_RATIO_SIGNAL_FACTOR, estimate_gain_by,
-    gain_rows, median, push_ratios,
+    GainEstimate, GainRows, MAX_GAIN_SAMPLES, MIN_GAIN_SAMPLES, MIN_RATIO_SIGNAL_FACTOR,
+    estimate_gain_by, gain_rows, median, push_ratios,
 };
 use super::planes::{AzimuthBlend, PlaneCache, PlaneView};
 use super::warp::WarpMap;
@@ -66,6 +66,36 @@ impl Rank2Accum {
     /// The same aggregate as a [`PixelAccum`] of rank 2.
     pub fn into_pixel_accum(self) -> PixelAccum {
         PixelAccum::from_rank2(self)
+    }
+
+    /// The pixels `r` of the aggregate, for [`score_mono`] over a segment.
+    fn view(&mut self, r: Range<usize>) -> Rank2View<'_> {
+        Rank2View {
+            top0: &mut self.top0[r.clone()],
+            top1: &mut self.top1[r.clone()],
+            signed_max: &mut self.signed_max[r.clone()],
+            arg_max: &mut self.arg_max[r.clone()],
+            sum_abs: &mut self.sum_abs[r.clone()],
+            scored: &mut self.scored[r.clone()],
+            over_low: &mut self.over_low[r],
+        }
+    }
+}
+
+/// A run of pixels of a [`Rank2Accum`] (the kernel's view of it).
+struct Rank2View<'a> {
+    top0: &'a mut [f32],
+    top1: &'a mut [f32],
+    signed_max: &'a mut [f32],
+    arg_max: &'a mut [u32],
+    sum_abs: &'a mut [f32],
+    scored: &'a mut [u32],
+    over_low: &'a mut [u32],
+}
+
+impl Rank2View<'_> {
+    fn len(&self) -> usize {
+        self.scored.len()
     }
 }
 
@@ -126,6 +156,21 @@ pub fn score_mono(
     stats: &mut SituationScore,
 ) {
     let n = acc.pixels();
+    score_mono_view(plane, situation, gain, lim, low, &mut acc.view(0..n), stats);
+}
+
+/// [`score_mono`] into a run of pixels of an aggregate.
+#[allow(clippy::too_many_arguments, reason = "one plane's inputs and outputs")]
+fn score_mono_view(
+    plane: &MonoPlane<'_>,
+    situation: u32,
+    gain: f64,
+    lim: &ScoreLimits,
+    low: f32,
+    acc: &mut Rank2View<'_>,
+    stats: &mut SituationScore,
+) {
+    let n = acc.len();
     assert!(
         plane.a.len() >= n
             && plane.inside.len() >= n
@@ -153,7 +198,7 @@ unsafe fn score_mono_avx2(
     gain: f64,
     lim: &ScoreLimits,
     low: f32,
-    acc: &mut Rank2Accum,
+    acc: &mut Rank2View<'_>,
     stats: &mut SituationScore,
 ) {
     // SAFETY: AVX2 is enabled here; the sizes were checked by score_mono.
@@ -191,10 +236,10 @@ mod avx2 {
         gain: f64,
         lim: &ScoreLimits,
         low: f32,
-        acc: &mut Rank2Accum,
+        acc: &mut Rank2View<'_>,
         stats: &mut SituationScore,
     ) {
-        let n = acc.pixels();
+        let n = acc.len();
         let n8 = n / 8 * 8;
         let inv_gain = _mm256_set1_ps((1.0 / gain) as f32);
         let gain_v = _mm256_set1_ps(gain as f32);
@@ -204,6 +249,8 @@ mod avx2 {
         let zero = _mm256_setzero_ps();
         let fmax = _mm256_set1_ps(f32::MAX);
         let fmin = _mm256_set1_ps(-f32::MAX);
+        let zmax = _mm256_set1_ps(MAX_ABS_Z);
+        let zmin = _mm256_set1_ps(-MAX_ABS_Z);
         let inf = _mm256_set1_ps(f32::INFINITY);
         let nan = _mm256_set1_ps(f32::NAN);
         let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
@@ -296,7 +343,15 @@ mod avx2 {
                     ),
                     _mm256_cmp_ps::<_CMP_LE_OQ>(sd, zero),
                 );
-                let z = _mm256_div_ps(_mm256_sub_ps(_mm256_mul_ps(s, inv_gain), m), sd);
+                // clamp_z: NaN passes (max/min return their second
+                // operand when either is NaN).
+                let z = _mm256_min_ps(
+                    zmax,
+                    _mm256_max_ps(
+                        zmin,
+                        _mm256_div_ps(_mm256_sub_ps(_mm256_mul_ps(s, inv_gain), m), sd),
+                    ),
+                );
                 let sat_s = _mm256_and_ps(
                     _mm256_cmp_ps::<_CMP_GE_OQ>(s, sat),
                     _mm256_cmp_ps::<_CMP_LE_OQ>(z, zero),
@@ -404,7 +459,7 @@ fn dispatch(
     gain: f64,
     lim: &ScoreLimits,
     low: f32,
-    acc: &mut Rank2Accum,
+    acc: &mut Rank2View<'_>,
     stats: &mut SituationScore,
 ) {
     match (plane.b.is_some(), plane.plain.is_some()) {
@@ -435,7 +490,7 @@ fn body<const TWO: bool, const ENVELOPE: bool>(
     gain: f64,
     lim: &ScoreLimits,
     low: f32,
-    acc: &mut Rank2Accum,
+    acc: &mut Rank2View<'_>,
     stats: &mut SituationScore,
 ) {
     let init = Counts {
@@ -457,13 +512,13 @@ fn body_range<const TWO: bool, const ENVELOPE: bool>(
     gain: f64,
     lim: &ScoreLimits,
     low: f32,
-    acc: &mut Rank2Accum,
+    acc: &mut Rank2View<'_>,
     stats: &mut SituationScore,
     from: usize,
     mut sums: [f64; 8],
     mut total: Counts,
 ) {
-    let n = acc.pixels();
+    let n = acc.len();
     let inv_gain = (1.0 / gain) as f32;
     let gain = gain as f32;
     let (sat, dark) = (lim.saturated, lim.dark);
@@ -513,7 +568,7 @@ fn body_range<const TWO: bool, const ENVELOPE: bool>(
             };
             let sat_m = m.is_nan() | (m >= sat);
             let dark_m = (m < dark) | sd.is_nan() | (sd <= 0.0);
-            let z = (s * inv_gain - m) / sd;
+            let z = clamp_z((s * inv_gain - m) / sd);
             let sat_s = (s >= sat) & (z <= 0.0);
             let ok1 = ins & valid;
             let ok2 = ok1 & !sat_m;
@@ -635,22 +690,62 @@ pub fn first_pass_mono(
     situations: &[usize],
     cancelled: &(dyn Fn() -> bool + Sync),
 ) -> Result<(PixelAccum, Vec<(usize, SituationScore)>), CompareError> {
-    let gains = gains_mono(pass, situations, cancelled)?;
     let h = pass.golden.header();
     let (w, height) = (h.width as usize, h.height as usize);
-    let n = w * height;
+    let gains = gains_mono(pass, situations, gain_rows(w, height, 1), cancelled)?;
     // Bands of about BAND_PX pixels, at least two per thread.
     let threads = rayon::current_num_threads().max(1);
     let band_rows = (BAND_PX / w.max(1))
         .min(height.div_ceil(2 * threads))
         .max(1);
-    let bands: Vec<Range<usize>> = (0..height)
+    let bands: Vec<Vec<Range<usize>>> = (0..height)
         .step_by(band_rows)
-        .map(|y| y * w..(y + band_rows).min(height) * w)
+        .map(|y| {
+            let rows = y * w..(y + band_rows).min(height) * w;
+            vec![rows]
+        })
         .collect();
+    bands_mono(
+        pass,
+        situations,
+        &gains,
+        pass.wmap.inside(),
+        false,
+        &bands,
+        cancelled,
+    )
+}
+
+/// Phase 2 of [`first_pass_mono`] over `bands` (whole rows, ascending,
+/// disjoint), scoring the golden pixels where `mask` holds (a subset of the
+/// pixels inside the sample); with `mask_uncounted` the pixels it leaves
+/// out are not counted as outside (the fine pass of coarse-to-fine scores
+/// only its tiles), else they are. Pixels of no band are not scored.
+#[allow(clippy::too_many_arguments, reason = "one pass's inputs")]
+fn bands_mono(
+    pass: &MonoPass<'_>,
+    situations: &[usize],
+    gains: &[GainEstimate],
+    mask: &[bool],
+    mask_uncounted: bool,
+    bands: &[Vec<Range<usize>>],
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(PixelAccum, Vec<(usize, SituationScore)>), CompareError> {
+    let h = pass.golden.header();
+    let n = h.width as usize * h.height as usize;
     let parts: Vec<(Rank2Accum, Vec<SituationScore>)> = bands
         .par_iter()
-        .map(|band| score_band(pass, situations, &gains, band.clone(), cancelled))
+        .map(|band| {
+            score_band(
+                pass,
+                situations,
+                gains,
+                band,
+                mask,
+                mask_uncounted,
+                cancelled,
+            )
+        })
         .collect::<Result<_, _>>()?;
     // Bands in order: the aggregate is a copy, the statistics sums (the
     // same in any thread count).
@@ -669,14 +764,19 @@ pub fn first_pass_mono(
         })
         .collect();
     for (band, (a, st)) in bands.iter().zip(parts) {
-        let r = band.clone();
-        acc.top0[r.clone()].copy_from_slice(&a.top0);
-        acc.top1[r.clone()].copy_from_slice(&a.top1);
-        acc.signed_max[r.clone()].copy_from_slice(&a.signed_max);
-        acc.arg_max[r.clone()].copy_from_slice(&a.arg_max);
-        acc.sum_abs[r.clone()].copy_from_slice(&a.sum_abs);
-        acc.scored[r.clone()].copy_from_slice(&a.scored);
-        acc.over_low[r].copy_from_slice(&a.over_low);
+        let mut off = 0;
+        for r in band {
+            let o = off..off + r.len();
+            off += r.len();
+            let r = r.clone();
+            acc.top0[r.clone()].copy_from_slice(&a.top0[o.clone()]);
+            acc.top1[r.clone()].copy_from_slice(&a.top1[o.clone()]);
+            acc.signed_max[r.clone()].copy_from_slice(&a.signed_max[o.clone()]);
+            acc.arg_max[r.clone()].copy_from_slice(&a.arg_max[o.clone()]);
+            acc.sum_abs[r.clone()].copy_from_slice(&a.sum_abs[o.clone()]);
+            acc.scored[r.clone()].copy_from_slice(&a.scored[o.clone()]);
+            acc.over_low[r].copy_from_slice(&a.over_low[o]);
+        }
         for (s, b) in stats.iter_mut().zip(st) {
             s.outside_px += b.outside_px;
             s.non_finite_px += b.non_finite_px;
@@ -693,8 +793,77 @@ pub fn first_pass_mono(
     ))
 }
 
+/// The fine pass of coarse-to-fine for a one-channel part with
+/// `score_rank` 2 and a stored spread: `situations` scored at the golden
+/// pixels where `mask` holds (the suspicious tiles, inside the sample)
+/// only, with each situation's gain from the rows `gain` (fewer than the
+/// first pass's: the fine pass's gain sample). Scoring runs the first
+/// pass's fused kernel over the runs of tiles (`tile_rows` × `tile_rows`
+/// pixels) that hold a masked pixel, one band per tile row, each sample
+/// plane warped from its stored bytes once per band (the plane-at-a-time
+/// fine pass sampled the warp pixel by pixel and estimated the gain from
+/// scattered pixels: on brushed steel that made coarse-to-fine slower than
+/// the full pass). The
+/// values are the scalar fine pass's (the kernel's, tested bit for bit
+/// against `score_plane`); the per-situation statistics count the masked
+/// pixels only, as that pass did.
+pub fn fine_pass_mono(
+    pass: &MonoPass<'_>,
+    situations: &[usize],
+    gain: GainRows,
+    mask: &[bool],
+    tile_rows: usize,
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(PixelAccum, Vec<(usize, SituationScore)>), CompareError> {
+    let gains = gains_mono(pass, situations, gain, cancelled)?;
+    let h = pass.golden.header();
+    let (w, height) = (h.width as usize, h.height as usize);
+    let t = tile_rows.max(1);
+    // Per tile row, the runs of tiles (t × t) holding a masked pixel, as
+    // pixel runs row by row; one band per tile row.
+    let tiles_x = w.div_ceil(t);
+    let mut bands: Vec<Vec<Range<usize>>> = Vec::new();
+    for y0 in (0..height).step_by(t) {
+        let y1 = (y0 + t).min(height);
+        let hot: Vec<bool> = (0..tiles_x)
+            .map(|tx| {
+                let x = tx * t..((tx + 1) * t).min(w);
+                (y0..y1).any(|y| mask[y * w + x.start..y * w + x.end].iter().any(|&m| m))
+            })
+            .collect();
+        let mut spans = Vec::new();
+        let mut tx = 0;
+        while tx < tiles_x {
+            if !hot[tx] {
+                tx += 1;
+                continue;
+            }
+            let start = tx;
+            while tx < tiles_x && hot[tx] {
+                tx += 1;
+            }
+            spans.push(start * t..(tx * t).min(w));
+        }
+        if spans.is_empty() {
+            continue;
+        }
+        let mut band = Vec::with_capacity(spans.len() * (y1 - y0));
+        for y in y0..y1 {
+            for x in &spans {
+                band.push(y * w + x.start..y * w + x.end);
+            }
+        }
+        bands.push(band);
+    }
+    let (acc, mut stats) = bands_mono(pass, situations, &gains, mask, true, &bands, cancelled)?;
+    for (_, st) in &mut stats {
+        st.pass = ScorePass::Tiles;
+    }
+    Ok((acc, stats))
+}
+
 fn accepted(gain: f64) -> bool {
-    gain >= 1.0 / MAX_GAIN_FACTOR && gain <= MAX_GAIN_FACTOR
+    (1.0 / MAX_GAIN_FACTOR..=MAX_GAIN_FACTOR).contains(&gain)
 }
 
 /// Whether the sample's planes can be warped straight from their stored
@@ -719,12 +888,12 @@ fn f16_direct(reader: &AbtfReader) -> bool {
 fn gains_mono(
     pass: &MonoPass<'_>,
     situations: &[usize],
+    rows: GainRows,
     cancelled: &(dyn Fn() -> bool + Sync),
 ) -> Result<Vec<GainEstimate>, CompareError> {
     let h = pass.golden.header();
     let (w, height) = (h.width as usize, h.height as usize);
     let spp = w * height;
-    let rows = gain_rows(w, height, 1);
     let row_list: Vec<Range<usize>> = rows.rows().collect();
     let threads = rayon::current_num_threads().max(1);
     let chunk = situations
@@ -750,67 +919,54 @@ fn gains_mono(
             let mut cache = PlaneCache::new();
             let mut mean_buf = Vec::new();
             let mut scratch = Vec::new();
-            // The warped gain rows of up to two recipe planes.
+            // The warped gain rows of the last planes: consecutive
+            // situations of a φ ring share one, so each plane's rows are
+            // warped about once (the values do not depend on who asks).
             let per = row_list.len() * w;
-            let mut warped: [Vec<f32>; 2] = [vec![0.0; per], vec![0.0; per]];
+            let mut rows_cache = PlaneCache::new();
             let mut blended = vec![0f32; per];
             for &i in chunk {
                 if cancelled() {
                     return Err(CompareError::Cancelled);
                 }
                 let recipe = pass.blend.recipe(i);
-                // f16: warped straight from the stored bytes; else decoded
-                // into a cache first.
-                let mut stored: Vec<&[u8]> = Vec::with_capacity(2);
-                if direct {
-                    for &j in recipe.planes() {
-                        stored.push(pass.reader.plane_bytes(j)?);
-                    }
-                } else {
-                    cache.hold(recipe.planes(), spp, |j, buf: &mut [f32]| {
-                        PlaneView::open(pass.reader, j).map(|v| {
-                            v.decode_into(buf);
-                        })
-                    })?;
-                }
                 // Warp the gain rows of each plane, then blend (the first
-                // pass's order of operations).
-                let warp_rows = |j: usize, dst: &mut [f32]| {
-                    let q = recipe.planes().iter().position(|&x| x == j).unwrap_or(0);
-                    for (r, plan) in plans.iter().enumerate() {
-                        let row = &mut dst[r * w..(r + 1) * w];
-                        match stored.get(q) {
-                            Some(bytes) => pass.wmap.warp_planned_f16(plan, bytes, row),
-                            None => pass
-                                .wmap
-                                .warp_planned(plan, cache.get(j).unwrap_or(&[]), row),
+                // pass's order of operations). f16: warped straight from
+                // the stored bytes; else decoded into a cache first.
+                rows_cache.hold(recipe.planes(), per, |j, dst: &mut [f32]| {
+                    if direct {
+                        let bytes = pass.reader.plane_bytes(j)?;
+                        for (r, plan) in plans.iter().enumerate() {
+                            pass.wmap
+                                .warp_planned_f16(plan, bytes, &mut dst[r * w..(r + 1) * w]);
+                        }
+                    } else {
+                        cache.hold(&[j], spp, |j, buf: &mut [f32]| {
+                            PlaneView::open(pass.reader, j).map(|v| {
+                                v.decode_into(buf);
+                            })
+                        })?;
+                        let src = cache.get(j).unwrap_or(&[]);
+                        for (r, plan) in plans.iter().enumerate() {
+                            pass.wmap
+                                .warp_planned(plan, src, &mut dst[r * w..(r + 1) * w]);
                         }
                     }
-                };
+                    Ok::<_, CompareError>(())
+                })?;
+                let plane = |j: usize| rows_cache.get(j).unwrap_or(&[]);
                 let values: &[f32] = match (recipe.planes(), recipe.weights()) {
-                    ([j], _) => {
-                        warp_rows(*j, &mut warped[0]);
-                        &warped[0]
-                    }
+                    ([j], _) => plane(*j),
                     ([j, k], [wj, wk]) => {
-                        let [a, b] = &mut warped;
-                        warp_rows(*j, a);
-                        warp_rows(*k, b);
-                        for ((o, &x), &y) in blended.iter_mut().zip(a.iter()).zip(b.iter()) {
+                        for ((o, &x), &y) in blended.iter_mut().zip(plane(*j)).zip(plane(*k)) {
                             *o = 0.0 + wj * x + wk * y;
                         }
                         &blended
                     }
                     (planes, _) => {
                         // More than two planes (not made by a grid's φ
-                        // ring): warp each, then the recipe's fold.
-                        let mut per_plane = Vec::with_capacity(planes.len());
-                        for &j in planes {
-                            let mut v = vec![0f32; per];
-                            warp_rows(j, &mut v);
-                            per_plane.push(v);
-                        }
-                        let views: Vec<&[f32]> = per_plane.iter().map(|v| v.as_slice()).collect();
+                        // ring): the recipe's fold of the warped rows.
+                        let views: Vec<&[f32]> = planes.iter().map(|&j| plane(j)).collect();
                         recipe.apply(&views, &mut blended);
                         &blended
                     }
@@ -872,30 +1028,45 @@ fn gains_mono(
     Ok(gains)
 }
 
-/// Phase 2 of [`first_pass_mono`] for the golden pixels `band` (whole
-/// rows): its aggregate and, per entry of `situations`, its statistics.
+/// Phase 2 of [`first_pass_mono`] for the golden pixels of `band`
+/// (ascending disjoint runs of pixels; the first pass's bands are one run
+/// of whole rows, the fine pass's the rows of its tiles): its aggregate
+/// (the runs one after the other) and, per entry of `situations`, its
+/// statistics.
 fn score_band(
     pass: &MonoPass<'_>,
     situations: &[usize],
     gains: &[GainEstimate],
-    band: Range<usize>,
+    band: &[Range<usize>],
+    mask: &[bool],
+    mask_uncounted: bool,
     cancelled: &(dyn Fn() -> bool + Sync),
 ) -> Result<(Rank2Accum, Vec<SituationScore>), CompareError> {
     let h = pass.golden.header();
     let w = h.width as usize;
-    let len = band.len();
+    let len: usize = band.iter().map(|r| r.len()).sum();
     let mut acc = Rank2Accum::new(len);
     let mut stats = vec![SituationScore::default(); situations.len()];
-    // f16: warped straight from the stored bytes (a plan over the whole
+    // f16: warped straight from the stored bytes (plans over the whole
     // plane); else the band's source rows decoded first.
     let direct = f16_direct(pass.reader);
     let rows = if direct {
         0..h.height as usize
     } else {
-        pass.wmap.source_rows(band.clone())
+        band.iter()
+            .map(|r| pass.wmap.source_rows(r.clone()))
+            .filter(|r| !r.is_empty())
+            .reduce(|a, b| a.start.min(b.start)..a.end.max(b.end))
+            .unwrap_or(0..0)
     };
     let src_start = rows.start * w;
-    let plan = pass.wmap.plan_mono(band.clone(), rows.clone());
+    // Per run: its offset in the aggregate and its warp plan.
+    let mut runs = Vec::with_capacity(band.len());
+    let mut off = 0;
+    for r in band {
+        runs.push((off, r.clone(), pass.wmap.plan_mono(r.clone(), rows.clone())));
+        off += r.len();
+    }
     let mut decoded = vec![0f32; if direct { 0 } else { rows.len() * w }];
     let mut cache = PlaneCache::new();
     let (mut mean_buf, mut spread_buf) = (Vec::new(), Vec::new());
@@ -903,7 +1074,14 @@ fn score_band(
         // The caller checks that the model stores its spread.
         return Ok((acc, stats));
     };
-    let inside = &pass.wmap.inside()[band.clone()];
+    // Pixels the mask leaves out that are not to count as outside.
+    let uncounted = if mask_uncounted {
+        band.iter()
+            .map(|r| mask[r.clone()].iter().filter(|&&m| !m).count() as u64)
+            .sum()
+    } else {
+        0
+    };
     let mut need = Vec::with_capacity(4);
     let mut blended = Vec::new();
     for (&i, st) in situations.iter().zip(stats.iter_mut()) {
@@ -923,11 +1101,17 @@ fn score_band(
         }
         cache.hold(&need, len, |j, buf: &mut [f32]| {
             if direct {
-                pass.wmap
-                    .warp_planned_f16(&plan, pass.reader.plane_bytes(j)?, buf);
+                let bytes = pass.reader.plane_bytes(j)?;
+                for (off, r, plan) in &runs {
+                    pass.wmap
+                        .warp_planned_f16(plan, bytes, &mut buf[*off..*off + r.len()]);
+                }
             } else {
                 PlaneView::open(pass.reader, j)?.decode_range_into(src_start, &mut decoded);
-                pass.wmap.warp_planned(&plan, &decoded, buf);
+                for (off, r, plan) in &runs {
+                    pass.wmap
+                        .warp_planned(plan, &decoded, &mut buf[*off..*off + r.len()]);
+                }
             }
             Ok::<_, CompareError>(())
         })?;
@@ -944,15 +1128,28 @@ fn score_band(
         };
         let mean = golden_plane(pass.golden.mean_reader(), i, &mut mean_buf)?;
         let spread = golden_plane(spread_reader, i, &mut spread_buf)?;
-        let mp = MonoPlane {
-            a,
-            b,
-            plain: two_values.then(|| plane(i)),
-            inside,
-            mean: &mean[band.clone()],
-            spread: &spread[band.clone()],
-        };
-        score_mono(&mp, i as u32, gain, pass.lim, pass.low, &mut acc, st);
+        let plain = two_values.then(|| plane(i));
+        for (off, r, _) in &runs {
+            let o = *off..*off + r.len();
+            let mp = MonoPlane {
+                a: &a[o.clone()],
+                b: b.map(|(b, wa, wb)| (&b[o.clone()], wa, wb)),
+                plain: plain.map(|p| &p[o.clone()]),
+                inside: &mask[r.clone()],
+                mean: &mean[r.clone()],
+                spread: &spread[r.clone()],
+            };
+            score_mono_view(
+                &mp,
+                i as u32,
+                gain,
+                pass.lim,
+                pass.low,
+                &mut acc.view(o),
+                st,
+            );
+        }
+        st.outside_px -= uncounted;
     }
     Ok((acc, stats))
 }
@@ -1049,6 +1246,7 @@ mod tests {
         spread[10] = f32::NAN;
         spread[11] = f32::INFINITY;
         spread[12] = -1.0;
+        spread[13] = 1e-45; // z beyond MAX_ABS_Z: clamped
         let plane = |k: u32| -> Vec<f32> {
             (0..n)
                 .map(|p| {
@@ -1084,7 +1282,7 @@ mod tests {
                     };
                     let mut f = SituationScore::default();
                     if portable {
-                        dispatch(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
+                        dispatch(&mp, sit, gain, &LIM, 2.5, &mut fused.view(0..n), &mut f);
                     } else {
                         score_mono(&mp, sit, gain, &LIM, 2.5, &mut fused, &mut f);
                     }
@@ -1246,7 +1444,16 @@ mod timing {
             let ns = (thread_cpu_s() - t0) * 1e9 / (reps * band.len()) as f64;
             let t0 = thread_cpu_s();
             for r in 0..reps {
-                dispatch(&mp, r as u32, 1.01, &lim, 3.0, &mut acc, &mut st);
+                let len = acc.pixels();
+                dispatch(
+                    &mp,
+                    r as u32,
+                    1.01,
+                    &lim,
+                    3.0,
+                    &mut acc.view(0..len),
+                    &mut st,
+                );
             }
             let ns_p = (thread_cpu_s() - t0) * 1e9 / (reps * band.len()) as f64;
             eprintln!("score two {two} envelope {env}: {ns:.3} ns/px (portable {ns_p:.3})");

@@ -210,7 +210,11 @@ pub fn push_ratios(
     let mut k = 0;
     for i in 0..n {
         let (s, m) = (values[i], mean[i]);
-        let m = if m.is_nan() { 0.0 } else { m.clamp(-f32::MAX, f32::MAX) };
+        let m = if m.is_nan() {
+            0.0
+        } else {
+            m.clamp(-f32::MAX, f32::MAX)
+        };
         let ok = inside[i] & s.is_finite() & (m >= floor) & (m < saturated) & (s < saturated);
         dst[k] = s / m;
         k += usize::from(ok);
@@ -389,9 +393,21 @@ mod tests {
                         2 => [(next() - 0.5) as f32, 0.0, -0.0][i % 3],
                         // Bimodal: the window misses the middle of a
                         // subsample that straddles the gap.
-                        3 => if i % 2 == 0 { 1.0 } else { 50.0 + next() as f32 },
+                        3 => {
+                            if i % 2 == 0 {
+                                1.0
+                            } else {
+                                50.0 + next() as f32
+                            }
+                        }
                         // A defect: a tenth of the values far off.
-                        4 => if i % 10 == 0 { 9.0 } else { (0.97 + 0.01 * next()) as f32 },
+                        4 => {
+                            if i % 10 == 0 {
+                                9.0
+                            } else {
+                                (0.97 + 0.01 * next()) as f32
+                            }
+                        }
                         // Sorted ascending (a worst case for a strided sample).
                         _ => i as f32 * 1e-4,
                     })

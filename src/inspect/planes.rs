@@ -276,7 +276,29 @@ pub enum RegistrationImage {
     /// unchanged (0.011° and 0.033° against 0.014° and 0.031°). It also
     /// cancels LED drift per situation before registration sees it.
     NormalizedMean,
+    /// [`RegistrationImage::NormalizedMean`] over the situations with θ in
+    /// [[`MID_THETA_MIN_DEG`], [`MID_THETA_MAX_DEG`]) only (over all of them
+    /// when fewer than a quarter lie there).
+    ///
+    /// Why (session 3, issue 3 item 2): near the zenith a glossy part's
+    /// highlight follows the light and the turntable, and on brushed steel
+    /// it slides *along* the brushing as the part turns (the brushing
+    /// direction wanders by a few degrees), which pulls the weakly pinned
+    /// shift along the stripes; at grazing θ the images are dark and the
+    /// rig-fixed irradiance falloff is strongest. Measured on the virtual
+    /// rig (quick profile, placement ±8 px and ±3°, 16 parts against a
+    /// reference, `tests/compare.rs` `registration_accuracy`): brushed
+    /// steel worst shift error 0.051 px and rotation 0.038° (normalized
+    /// mean: 0.111 px, 0.030°; θ < 30° alone: 2.5 px); woven textile 0.024
+    /// px, 0.049° (0.043 px, 0.048°); coated plastic 0.011 px, 0.019°
+    /// (0.014 px, 0.013°).
+    NormalizedMidTheta,
 }
+
+/// Situations with θ from this (inclusive) ...
+pub const MID_THETA_MIN_DEG: f64 = 30.0;
+/// ... to this (exclusive) make [`RegistrationImage::NormalizedMidTheta`].
+pub const MID_THETA_MAX_DEG: f64 = 60.0;
 
 impl RegistrationImage {
     /// `mean` or `normalized-mean`.
@@ -284,6 +306,7 @@ impl RegistrationImage {
         match self {
             Self::Mean => "mean",
             Self::NormalizedMean => "normalized-mean",
+            Self::NormalizedMidTheta => "normalized-mid-theta",
         }
     }
 }
@@ -306,6 +329,21 @@ pub fn registration_image_checked_with(
     let spp = reader.samples_per_plane();
     let n = reader.plane_count();
     let planes: Vec<usize> = (0..n).collect();
+    // Which planes enter (all but for the mid-θ kind).
+    let mut band = vec![true; n];
+    if kind == RegistrationImage::NormalizedMidTheta {
+        let mid: Vec<bool> = h
+            .situations
+            .situations()
+            .iter()
+            .map(|s| (MID_THETA_MIN_DEG..MID_THETA_MAX_DEG).contains(&s.theta_deg))
+            .collect();
+        if mid.len() == n && 4 * mid.iter().filter(|&&m| m).count() >= n {
+            band = mid;
+        }
+    }
+    // Decoded f16 values lie on the grid of 2^-24 (see finite_sum).
+    let f16_grid = h.sample_type == crate::abtf::SampleType::F16;
     struct Part {
         sum: Vec<f64>,
         finite: Vec<u32>,
@@ -329,11 +367,11 @@ pub fn registration_image_checked_with(
                 part.bad.push(bad);
                 let weight = match kind {
                     RegistrationImage::Mean => 1.0,
-                    RegistrationImage::NormalizedMean => {
-                        let (s, c) = buf
-                            .iter()
-                            .filter(|v| v.is_finite())
-                            .fold((0f64, 0u64), |(s, c), &v| (s + f64::from(v), c + 1));
+                    RegistrationImage::NormalizedMean | RegistrationImage::NormalizedMidTheta => {
+                        if !band[i] {
+                            continue;
+                        }
+                        let (s, c) = finite_sum(&buf, f16_grid);
                         let m = s / c.max(1) as f64;
                         if m > 0.0 && m.is_finite() {
                             1.0 / m
@@ -398,6 +436,79 @@ pub fn registration_image_checked_with(
         },
         bad_per_plane,
     ))
+}
+
+/// The sum in f64 and the count of the finite values of `values`, equal
+/// to the sequential sum in index order.
+///
+/// Why not just that sum: it is a chain of dependent f64 additions, one
+/// per value (a tenth of a comparison's CPU time at `default.toml`). With
+/// `f16_grid` (every finite value a multiple of 2^-24, as decoded f16 values
+/// are) and Σ|v| below 2^28, every partial sum in any order is a multiple of
+/// 2^-24 below 2^28, which f64 (53 bits) holds exactly: the sum in eight
+/// lanes is then the exact sum, which is the sequential sum, bit for bit.
+/// Otherwise (or beyond that bound) the sequential sum.
+fn finite_sum(values: &[f32], f16_grid: bool) -> (f64, u64) {
+    if f16_grid {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked above).
+            if let Some(r) = unsafe { lanes_sum_avx2(values) } {
+                return r;
+            }
+            return sequential_sum(values);
+        }
+        if let Some(r) = lanes_sum(values) {
+            return r;
+        }
+    }
+    sequential_sum(values)
+}
+
+fn sequential_sum(values: &[f32]) -> (f64, u64) {
+    values
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((0f64, 0u64), |(s, c), &v| (s + f64::from(v), c + 1))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn lanes_sum_avx2(values: &[f32]) -> Option<(f64, u64)> {
+    lanes_sum(values)
+}
+
+/// [`finite_sum`] in eight lanes; `None` when Σ|v| reaches 2^28 (the sum
+/// might then differ from the sequential one).
+#[inline(always)]
+fn lanes_sum(values: &[f32]) -> Option<(f64, u64)> {
+    const BOUND: f64 = (1u64 << 28) as f64;
+    let (mut s, mut a, mut c) = ([0f64; 8], [0f64; 8], [0u64; 8]);
+    let chunks = values.chunks_exact(8);
+    let rest = chunks.remainder();
+    for x in chunks {
+        for k in 0..8 {
+            let ok = x[k].is_finite();
+            let v = if ok { f64::from(x[k]) } else { 0.0 };
+            s[k] += v;
+            a[k] += v.abs();
+            c[k] += u64::from(ok);
+        }
+    }
+    for (k, &x) in rest.iter().enumerate() {
+        let ok = x.is_finite();
+        let v = if ok { f64::from(x) } else { 0.0 };
+        s[k] += v;
+        a[k] += v.abs();
+        c[k] += u64::from(ok);
+    }
+    let abs: f64 = a.iter().sum();
+    // NaN-safe: a NaN bound (never: only finite values enter) falls back.
+    if abs < BOUND {
+        Some((s.iter().sum(), c.iter().sum()))
+    } else {
+        None
+    }
 }
 
 /// One plane of one channel into the registration image's sums: the
@@ -950,6 +1061,47 @@ impl<'a> BlendView<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_lane_sum_of_f16_values_is_the_sequential_sum() {
+        // f16 values of many magnitudes (subnormals to 60 000), non-finite
+        // ones, a length that is not a multiple of eight.
+        let mut values: Vec<f32> = (0..10_007u32)
+            .map(|i| {
+                let h = i.wrapping_mul(2654435761).rotate_left(7);
+                let v = half::f16::from_bits((h & 0x7fff) as u16 | (((h >> 20) & 1) << 15) as u16);
+                v.to_f32()
+            })
+            .collect();
+        values[3] = f32::NAN;
+        values[77] = f32::INFINITY;
+        for len in [0, 1, 7, 8, 9, 1000, values.len()] {
+            for scale in [1e-3f32, 1.0] {
+                // Scaling by a power of two keeps the 2^-24 grid only for
+                // 1.0; 1e-3 is off the grid: no f16_grid.
+                let v: Vec<f32> = values[..len].iter().map(|&x| x * scale).collect();
+                let grid = scale == 1.0;
+                let (a, ca) = finite_sum(&v, grid);
+                let (b, cb) = sequential_sum(&v);
+                assert_eq!(ca, cb, "len {len} scale {scale}: count");
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "len {len} scale {scale}: {a} vs {b}"
+                );
+            }
+        }
+        // Small values (a real plane): the lanes, not the fallback.
+        let small: Vec<f32> = values
+            .iter()
+            .map(|&x| if x.abs() < 100.0 { x } else { 0.5 })
+            .collect();
+        assert!(lanes_sum(&small).is_some());
+        assert_eq!(
+            lanes_sum(&small).map(|r| r.0.to_bits()),
+            Some(sequential_sum(&small).0.to_bits())
+        );
+    }
     use crate::abtf::{AbtfHeader, Metadata, write_abtf};
     use crate::lighting::SituationTable;
 

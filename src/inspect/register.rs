@@ -218,7 +218,15 @@ pub enum Representation {
     /// Gradient magnitude of the lightly smoothed intensity: ignores offsets
     /// and smooth shading, at the cost of some noise.
     GradientMagnitude,
+    /// ln(v − min + ε), ε = [`LOG_EPS`] × (mean − min): compresses bright
+    /// highlights, so that the darker texture weighs as much as they do;
+    /// invariant to a gain and an offset like the intensity.
+    LogIntensity,
 }
+
+/// ε of [`Representation::LogIntensity`], relative to the image's mean
+/// above its minimum.
+pub const LOG_EPS: f64 = 0.05;
 
 /// Search bounds, acceptance thresholds and method switches of [`register`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -474,6 +482,13 @@ pub fn register(
             let gs = checked_stats("golden", &gg, 0.0)?;
             let ss = checked_stats("sample", &sg, 0.0)?;
             (gg.normalized(&gs), sg.normalized(&ss))
+        }
+        Representation::LogIntensity => {
+            let gl = g0.log_compressed();
+            let sl = s0.log_compressed();
+            let gs = checked_stats("golden", &gl, 0.0)?;
+            let ss = checked_stats("sample", &sl, 0.0)?;
+            (gl.normalized(&gs), sl.normalized(&ss))
         }
     };
 
@@ -788,6 +803,38 @@ impl Plane {
             .map(|(&v, &ok)| {
                 if ok {
                     ((f64::from(v) - s.mean) * inv) as f32
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Plane {
+            w: self.w,
+            h: self.h,
+            v,
+            ok: self.ok.clone(),
+        }
+    }
+
+    /// ln(v − min + ε) over valid pixels ([`Representation::LogIntensity`]).
+    fn log_compressed(&self) -> Plane {
+        let (mut lo, mut sum, mut n) = (f64::INFINITY, 0.0f64, 0usize);
+        for (&v, &ok) in self.v.iter().zip(&self.ok) {
+            if ok {
+                lo = lo.min(f64::from(v));
+                sum += f64::from(v);
+                n += 1;
+            }
+        }
+        let mean = if n > 0 { sum / n as f64 } else { 0.0 };
+        let eps = (LOG_EPS * (mean - lo)).max(f64::MIN_POSITIVE);
+        let v = self
+            .v
+            .iter()
+            .zip(&self.ok)
+            .map(|(&v, &ok)| {
+                if ok {
+                    ((f64::from(v) - lo).max(0.0) + eps).ln() as f32
                 } else {
                     0.0
                 }
@@ -2273,6 +2320,12 @@ mod tests {
             ..RegisterOptions::default()
         };
         check_transforms("fbm gradient", &tex, n, &ts, &SCENE, &opts);
+        // Log-compressed: gain and offset invariant too.
+        let opts = RegisterOptions {
+            representation: Representation::LogIntensity,
+            ..RegisterOptions::default()
+        };
+        check_transforms("fbm log, dim, noisy", &tex, n, &ts, &dim, &opts);
     }
 
     #[test]

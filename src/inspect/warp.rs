@@ -552,7 +552,7 @@ impl WarpMap {
             let fits = g.fast[gi]
                 && (g.base[gi] as usize)
                     .checked_sub(src_start)
-                    .is_some_and(|b| b + (rows - 1) * w + GROUP + 1 <= src_len);
+                    .is_some_and(|b| b + (rows - 1) * w + GROUP < src_len);
             if fits {
                 groups.push(FastGroup {
                     pixel: q as u32,
@@ -693,9 +693,10 @@ impl WarpMap {
     }
 
     /// Golden pixel `p` (one channel) from the sample read through
-    /// `at(sample pixel index)`: [`Self::sample_at`]'s arithmetic.
+    /// `at(sample pixel index)`: [`Self::sample_at`]'s arithmetic (NaN
+    /// outside the sample or where the value is not finite).
     #[inline(always)]
-    fn sample_with(&self, p: usize, at: impl Fn(u32) -> f32) -> f32 {
+    pub fn sample_with(&self, p: usize, at: impl Fn(u32) -> f32) -> f32 {
         if !self.inside.get(p).copied().unwrap_or(false) {
             return f32::NAN;
         }
@@ -794,6 +795,7 @@ impl WarpMap {
 /// `src`; the bilinear values (NaN where not finite) into `out`. `false`
 /// (and `out` untouched) when a row it reads lies outside `src`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments, reason = "one group's taps and output")]
 fn group_fast<const AVX2: bool>(
     src: &[f32],
     b: usize,
