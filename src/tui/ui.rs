@@ -478,10 +478,9 @@ fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
     if app.rig == super::app::Rig::Command {
         lines.push(Line::from(vec![
             Span::styled(" C ", key_style()),
-            Span::raw(format!(
-                " capture the good part on the rig into {} (then swap in the next and press C again)",
-                app.paths.golden_inbox.display()
-            )),
+            Span::raw(
+                " capture the good part now on the rig into that inbox; swap parts between Cs",
+            ),
         ]));
     }
     lines.push(Line::from(vec![
