@@ -36,6 +36,17 @@
 //! - a **coating** fault changes only the specular layer: the camera looks
 //!   down, so for a flat part the mirror direction is near θ = 0 and a rough
 //!   coating has a lobe around it; the response concentrates at small θ.
+//!   On a metal with a wide, anisotropic lobe (brushed steel) the mirror
+//!   situations themselves saturate and are not scored, and the lobe
+//!   carries the specular light to the camera from lights far from the
+//!   zenith: a dull spot darkens the part where the lobe lights it and
+//!   brightens the lobe's tails, in most situations *except* near the
+//!   zenith. That is what separates it from a stain there: an albedo change
+//!   is seen best with the light near the zenith (the diffuse term goes
+//!   with cos θ, and on a metal the near-zenith lobe is the light the stain
+//!   darkens), so a stain keeps at least [`STAIN_MIN_NEAR_ZENITH`] of its
+//!   response energy at θ ≤ [`SPECULAR_MAX_THETA_DEG`]; a broad response
+//!   without that is a coating fault.
 //!
 //! The thresholds were set on the virtual rig; the confusion matrix they
 //! give is measured in `tests/compare.rs` and reported in
@@ -113,6 +124,14 @@ pub const STAIN_MIN_ACTIVE: f64 = 0.35;
 /// A stain also responds with the light near the zenith: mean |z| over the
 /// situations of the smallest θ at least this fraction of the low threshold.
 pub const STAIN_MIN_ZENITH: f64 = 0.5;
+/// A stain has at least this fraction of its response energy with
+/// θ ≤ [`SPECULAR_MAX_THETA_DEG`] (about the share of those situations in
+/// an evenly spaced θ table: an albedo change is seen there at least as well
+/// as on average). Measured (virtual rig, quick profile, `tests/compare.rs`
+/// `confusion_matrix`): stains 0.26-0.32 on brushed steel, 0.37-0.45 on
+/// coated plastic and woven textile; coating faults on brushed steel, which
+/// respond broadly but away from the zenith, 0.04-0.13.
+pub const STAIN_MIN_NEAR_ZENITH: f64 = 0.2;
 
 /// A region of the low-threshold mask without a seed above the high
 /// threshold is still a defect when at least this many of its pixels have
@@ -411,8 +430,16 @@ pub fn classify(f: &ClassFeatures, low: f64) -> DefectClass {
         DefectClass::Dent
     } else if f.specular_fraction >= COATING_MIN_SPECULAR {
         DefectClass::Coating
-    } else if f.active_fraction >= STAIN_MIN_ACTIVE && f.zenith_score >= STAIN_MIN_ZENITH * low {
+    } else if f.active_fraction >= STAIN_MIN_ACTIVE
+        && f.zenith_score >= STAIN_MIN_ZENITH * low
+        && f.specular_fraction >= STAIN_MIN_NEAR_ZENITH
+    {
         DefectClass::Stain
+    } else if f.active_fraction >= STAIN_MIN_ACTIVE {
+        // Broad, but not an albedo change (too little near the zenith), and
+        // neither a groove nor a bowl: a specular-layer fault seen through a
+        // wide lobe (module docs).
+        DefectClass::Coating
     } else {
         DefectClass::Unknown
     }
@@ -615,6 +642,35 @@ mod tests {
         assert_eq!(
             classify(&features(&round, &coating, 3.0), 3.0),
             DefectClass::Coating
+        );
+        // A metal's dull spot: the mirror situations (θ < 20°) saturate and
+        // are not scored but the smallest-θ one at φ 0; broad response with
+        // both signs away from the zenith (darker where the wide lobe lights
+        // the part, φ 90/270; brighter in its tails), weak near it.
+        let metal = |t: f64, p: f64, near_zenith: f32| {
+            let mut r = if t < 20.0 {
+                resp(t, p, -near_zenith, near_zenith, 0.0)
+            } else if p == 90.0 || p == 270.0 {
+                resp(t, p, -8.0, 8.0, 0.2)
+            } else {
+                resp(t, p, 5.0, 5.0, -0.2)
+            };
+            if t < 10.0 && p != 0.0 {
+                r.scored_px = 0;
+            }
+            r
+        };
+        let f = features(&round, &all(&|t, p| metal(t, p, 2.5)), 3.0);
+        assert!(
+            f.active_fraction > 0.9 && f.zenith_score >= 1.5 && f.specular_fraction < 0.2,
+            "{f:?}"
+        );
+        assert_eq!(classify(&f, 3.0), DefectClass::Coating, "{f:?}");
+        // The same with a stain's near-zenith response is a stain.
+        let near = all(&|t, p| metal(t, p, 6.0));
+        assert_eq!(
+            classify(&features(&round, &near, 3.0), 3.0),
+            DefectClass::Stain
         );
         // A horizontal line lit from across (φ 90/270) responds, along not.
         let line = Region::from_pixels((0..30).map(|x| 5 * 30 + x).collect(), 30);
