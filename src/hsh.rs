@@ -44,7 +44,6 @@ use crate::abtf::{AbtfError, AbtfReader};
 use glam::DVec3;
 use rayon::prelude::*;
 use std::f64::consts::PI;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Largest supported order (9 terms).
@@ -223,7 +222,7 @@ impl HshFitter {
 /// Inverse of a symmetric positive semi-definite t × t matrix (row-major),
 /// Gauss-Jordan with partial pivoting; `None` when a pivot is below 1e-12 of
 /// the largest diagonal entry.
-fn invert(mut m: Vec<f64>, t: usize) -> Option<Vec<f64>> {
+pub(crate) fn invert(mut m: Vec<f64>, t: usize) -> Option<Vec<f64>> {
     let scale = (0..t).map(|i| m[i * t + i].abs()).fold(0.0, f64::max);
     if !(scale.is_finite() && scale > 0.0) {
         return None;
@@ -337,16 +336,10 @@ impl RtiFile {
 
     /// Writes the file (via a temporary beside it, renamed into place).
     pub fn write(&self, path: &Path) -> Result<(), HshError> {
-        let io = |source| HshError::Io {
+        crate::fsutil::write_atomic(path, &self.to_bytes()).map_err(|source| HshError::Io {
             path: path.to_path_buf(),
             source,
-        };
-        let tmp = path.with_extension("rti.tmp");
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(&self.to_bytes()).map_err(io)?;
-        f.sync_all().map_err(io)?;
-        drop(f);
-        std::fs::rename(&tmp, path).map_err(io)
+        })
     }
 
     /// Parses an HSH `.rti` strictly: comment lines (`#`) first, then the

@@ -36,7 +36,6 @@
 use crate::abtf::{AbtfError, AbtfReader};
 use glam::DVec3;
 use rayon::prelude::*;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Number of PTM coefficients per channel.
@@ -172,41 +171,14 @@ impl PtmFitter {
 }
 
 /// Inverse of a symmetric positive semi-definite 6 × 6 matrix; `None` when
-/// a pivot is below 1e-12 of the largest diagonal entry (singular).
-fn invert6(mut m: [[f64; TERMS]; TERMS]) -> Option<[[f64; TERMS]; TERMS]> {
-    let scale = (0..TERMS).map(|i| m[i][i].abs()).fold(0.0, f64::max);
-    if !(scale.is_finite() && scale > 0.0) {
-        return None;
-    }
-    let mut inv = [[0.0; TERMS]; TERMS];
-    for (i, row) in inv.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for c in 0..TERMS {
-        let p = (c..TERMS).max_by(|&a, &b| m[a][c].abs().total_cmp(&m[b][c].abs()))?;
-        if m[p][c].abs() <= 1e-12 * scale {
-            return None;
-        }
-        m.swap(c, p);
-        inv.swap(c, p);
-        let d = m[c][c];
-        for j in 0..TERMS {
-            m[c][j] /= d;
-            inv[c][j] /= d;
-        }
-        for r in 0..TERMS {
-            if r != c {
-                let f = m[r][c];
-                if f != 0.0 {
-                    for j in 0..TERMS {
-                        m[r][j] -= f * m[c][j];
-                        inv[r][j] -= f * inv[c][j];
-                    }
-                }
-            }
-        }
-    }
-    Some(inv)
+/// a pivot is below 1e-12 of the largest diagonal entry (singular). The
+/// Gauss-Jordan elimination is [`crate::hsh::invert`]'s.
+fn invert6(m: [[f64; TERMS]; TERMS]) -> Option<[[f64; TERMS]; TERMS]> {
+    let flat: Vec<f64> = m.iter().flatten().copied().collect();
+    let inv = crate::hsh::invert(flat, TERMS)?;
+    Some(std::array::from_fn(|i| {
+        std::array::from_fn(|j| inv[i * TERMS + j])
+    }))
 }
 
 /// Which PTM layout.
@@ -317,16 +289,10 @@ impl PtmFile {
 
     /// Writes the file (via a temporary beside it, renamed into place).
     pub fn write(&self, path: &Path) -> Result<(), PtmError> {
-        let io = |source| PtmError::Io {
+        crate::fsutil::write_atomic(path, &self.to_bytes()).map_err(|source| PtmError::Io {
             path: path.to_path_buf(),
             source,
-        };
-        let tmp = path.with_extension("ptm.tmp");
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(&self.to_bytes()).map_err(io)?;
-        f.sync_all().map_err(io)?;
-        drop(f);
-        std::fs::rename(&tmp, path).map_err(io)
+        })
     }
 
     /// Reads and parses a `.ptm` file.
