@@ -772,6 +772,41 @@ fn jobs_build_golden_from_capture_folders() {
 /// A station profile `rig-a`: quick with a `[rig.command]` driving the fake
 /// rig (`tests/tools/fake-rig.sh`), whose captures are the frames of the
 /// capture folder `source`.
+/// Scans a good quick-profile virtual part (ABTF into `dir`), keeping its
+/// captures as the capture folder `caps`.
+fn scan_keeping_captures(dir: &Path, part: &str, seed: u64, caps: &Path) {
+    let out = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
+        .args(["scan", "--profile", "quick", "--part", part])
+        .args(["--seed", &seed.to_string()])
+        .arg("--keep-captures")
+        .arg(caps)
+        .arg("--out")
+        .arg(dir.join(format!("{part}.abtf")))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "scan --keep-captures: {out:?}");
+}
+
+/// Presses B on the golden screen and runs the build to its end (a model,
+/// or a "not built" message).
+fn build_golden_with_b(app: &mut App, jobs: &mut Jobs) {
+    use crossterm::event::KeyCode;
+    let cmds = update(app, key(KeyCode::Char('b')));
+    pump(
+        app,
+        jobs,
+        cmds,
+        |a| {
+            a.golden.job.is_none()
+                && (a.golden.summary.is_some()
+                    || a.status
+                        .as_ref()
+                        .is_some_and(|(_, m)| m.contains("not built")))
+        },
+        "the golden build",
+    );
+}
+
 fn write_fake_rig_profile(paths: &StationPaths, dir: &Path, source: &Path) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/tools/fake-rig.sh");
     let state = dir.join("rig-state");
@@ -804,19 +839,8 @@ fn jobs_inspect_a_part_on_the_command_rig() {
     use crossterm::event::KeyCode;
     let dir = tempfile::tempdir().unwrap();
     let paths = StationPaths::new(dir.path().join("reports"));
-    let bin = env!("CARGO_BIN_EXE_abtf-inspect");
-    let scan = |part: &str, seed: u64, caps: &Path| {
-        let out = Command::new(bin)
-            .args(["scan", "--profile", "quick", "--part", part])
-            .args(["--seed", &seed.to_string()])
-            .arg("--keep-captures")
-            .arg(caps)
-            .arg("--out")
-            .arg(dir.path().join(format!("{part}.abtf")))
-            .output()
-            .unwrap();
-        assert!(out.status.success(), "scan --keep-captures: {out:?}");
-    };
+    let scan =
+        |part: &str, seed: u64, caps: &Path| scan_keeping_captures(dir.path(), part, seed, caps);
     // What the fake hardware rig "captures": a good virtual part's frames.
     let source = dir.path().join("source");
     scan("SRC-1", 4, &source);
@@ -833,20 +857,7 @@ fn jobs_inspect_a_part_on_the_command_rig() {
     assert_eq!(app.rig, abtf_inspect::tui::app::Rig::Command);
     update(&mut app, key(KeyCode::F(4)));
     app.status = None;
-    let cmds = update(&mut app, key(KeyCode::Char('b')));
-    pump(
-        &mut app,
-        &mut jobs,
-        cmds,
-        |a| {
-            a.golden.job.is_none()
-                && (a.golden.summary.is_some()
-                    || a.status
-                        .as_ref()
-                        .is_some_and(|(_, m)| m.contains("not built")))
-        },
-        "the golden build",
-    );
+    build_golden_with_b(&mut app, &mut jobs);
     assert_eq!(
         app.golden.summary.as_ref().map(|g| g.parts),
         Some(2),
@@ -926,23 +937,7 @@ fn jobs_capture_good_parts_on_the_command_rig_then_build_from_them() {
     let dir = tempfile::tempdir().unwrap();
     let paths = StationPaths::new(dir.path().join("reports"));
     let source = dir.path().join("source");
-    let out = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
-        .args([
-            "scan",
-            "--profile",
-            "quick",
-            "--part",
-            "SRC-1",
-            "--seed",
-            "4",
-        ])
-        .arg("--keep-captures")
-        .arg(&source)
-        .arg("--out")
-        .arg(dir.path().join("SRC-1.abtf"))
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "scan --keep-captures: {out:?}");
+    scan_keeping_captures(dir.path(), "SRC-1", 4, &source);
     write_fake_rig_profile(&paths, dir.path(), &source);
     let mut jobs = Jobs::new(paths.clone());
     let mut app = App::new(paths.clone());
@@ -995,20 +990,7 @@ fn jobs_capture_good_parts_on_the_command_rig_then_build_from_them() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     app.status = None;
-    let cmds = update(&mut app, key(KeyCode::Char('b')));
-    pump(
-        &mut app,
-        &mut jobs,
-        cmds,
-        |a| {
-            a.golden.job.is_none()
-                && (a.golden.summary.is_some()
-                    || a.status
-                        .as_ref()
-                        .is_some_and(|(_, m)| m.contains("not built")))
-        },
-        "the golden build",
-    );
+    build_golden_with_b(&mut app, &mut jobs);
     let g = app.golden.summary.as_ref().expect("golden model");
     assert_eq!(g.parts, 2, "{:?}", app.status);
     assert_eq!(g.part_ids, ["GOOD-001", "GOOD-002"], "{:?}", app.status);
