@@ -7,7 +7,7 @@ use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::profile::{Profile, Resample, SituationSelection};
 use abtf_inspect::rig::FrameSource;
 use abtf_inspect::rig::folder::{FolderRig, TeeSource};
-use abtf_inspect::rig::sim::{DefectSpec, SimRig};
+use abtf_inspect::rig::sim::{DefectSpec, Placement, SimRig};
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -52,6 +52,11 @@ enum Command {
         /// Defect to inject on the virtual rig, KIND[:key=val,...]; repeatable.
         #[arg(long = "defect")]
         defects: Vec<String>,
+        /// Virtual rig: place the part turned by this many degrees instead of
+        /// the seed's draw (the shift is still the seed's), e.g. to build a
+        /// golden model from parts that span the placement tolerance.
+        #[arg(long, allow_hyphen_values = true)]
+        rotation: Option<f64>,
         /// Also write the raw images as a capture folder (for --rig command:
         /// the capture folder, default OUT with the extension .captures).
         #[arg(long)]
@@ -226,6 +231,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             rig,
             seed,
             defects,
+            rotation,
             keep_captures,
             truth,
             resume,
@@ -236,8 +242,11 @@ fn run(cli: Cli) -> Result<Outcome> {
                 &profile,
                 &part,
                 &rig,
-                seed,
-                &defects,
+                SimPart {
+                    seed,
+                    defects: &defects,
+                    rotation_deg: rotation,
+                },
                 keep_captures.as_deref(),
                 truth.as_deref(),
                 &out,
@@ -400,19 +409,35 @@ fn build_options(profile: Option<&Profile>) -> BuildOptions {
     }
 }
 
+/// What the virtual rig draws or is told about a part (`scan --seed`,
+/// `--defect`, `--rotation`).
+struct SimPart<'a> {
+    seed: u64,
+    defects: &'a [String],
+    /// Placement rotation instead of the seed's draw.
+    rotation_deg: Option<f64>,
+}
+
 #[allow(clippy::too_many_arguments, reason = "one argument per scan flag")]
 fn scan(
     profile: &Profile,
     part: &str,
     rig: &str,
-    seed: u64,
-    defects: &[String],
+    sim_part: SimPart<'_>,
     keep_captures: Option<&Path>,
     truth: Option<&Path>,
     out: &Path,
     resume: bool,
 ) -> Result<BuildReport> {
     let opts = build_options(Some(profile));
+    let SimPart {
+        seed,
+        defects,
+        rotation_deg,
+    } = sim_part;
+    if rig != "sim" && rotation_deg.is_some() {
+        bail!("--rotation only applies to the virtual rig (--rig sim)");
+    }
     if rig == "sim" {
         let defect_args = defects;
         let defects = defects
@@ -423,7 +448,17 @@ fn scan(
             })
             .collect::<Result<Vec<_>>>()?;
         let specs = defects;
-        let sim = SimRig::new(profile, part, seed, specs)?;
+        let mut sim = SimRig::new(profile, part, seed, specs)?;
+        if let Some(r) = rotation_deg {
+            if !r.is_finite() || r.abs() > 180.0 {
+                bail!("--rotation {r}: must be finite, within [-180, 180] degrees");
+            }
+            let drawn = sim.placement();
+            sim = sim.with_placement(Placement {
+                rotation_deg: r,
+                ..drawn
+            });
+        }
         let placement = sim.placement();
         let mut opts = opts;
         opts.extra_metadata.insert(
@@ -447,7 +482,7 @@ fn scan(
         }
         if let Some(dir) = keep_captures {
             use abtf_inspect::rig::scan;
-            let id = scan::sim_identity(profile, part, seed, defect_args);
+            let id = scan::sim_identity(profile, part, seed, defect_args, rotation_deg);
             let (report, found) = scan::build_keeping_captures(&sim, &id, dir, resume, &opts, out)?;
             for line in found.lines() {
                 eprintln!("scan: {line}");
@@ -583,12 +618,24 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
         dir.display()
     );
 
+    // The good parts are laid on the turntable turned across the placement
+    // tolerance (-max, -max/3, +max/3, +max), as a golden model should be
+    // built (docs/golden-format.md): a sample turned within their range
+    // needs no azimuth compensation. Their shifts, drift and noise are
+    // the seeds'.
     let good_count = 4u64;
+    let max_rot = profile.sim.placement_rotation_deg;
     let mut good = Vec::new();
     for seed in 1..=good_count {
         let part = format!("GOOD-{seed}");
         let path = dir.join(format!("{part}.abtf"));
-        let r = scan(&profile, &part, "sim", seed, &[], None, None, &path, false)?;
+        let rotation = max_rot * (2.0 * (seed - 1) as f64 / (good_count - 1) as f64 - 1.0);
+        let sim_part = SimPart {
+            seed,
+            defects: &[],
+            rotation_deg: Some(rotation),
+        };
+        let r = scan(&profile, &part, "sim", sim_part, None, None, &path, false)?;
         print_build(&r);
         good.push(path);
     }
@@ -626,8 +673,11 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
             &profile,
             part,
             "sim",
-            seed,
-            &defects,
+            SimPart {
+                seed,
+                defects: &defects,
+                rotation_deg: None,
+            },
             None,
             truth.as_deref(),
             &path,

@@ -175,6 +175,47 @@ fn demo_runs_end_to_end_on_the_quick_profile() {
 }
 
 #[test]
+fn scan_rotation_places_the_virtual_part_as_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("r.abtf");
+    let base = ["scan", "--profile", "quick", "--part", "R", "--seed", "3"];
+    let with = |extra: &[&str]| {
+        let mut a: Vec<&str> = base.to_vec();
+        a.extend_from_slice(extra);
+        a.extend_from_slice(&["--out", s(&out)]);
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let placement = || {
+        let r = abtf_inspect::abtf::AbtfReader::open(&out).unwrap();
+        let sim = r.header().metadata.extra["sim"]["placement"].clone();
+        (
+            sim["dx_px"].as_f64().unwrap(),
+            sim["rotation_deg"].as_f64().unwrap(),
+        )
+    };
+    let args = with(&[]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let (dx, drawn) = placement();
+    let args = with(&["--rotation", "-2.5"]);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    // The rotation as given, the shift still the seed's.
+    assert_eq!(placement(), (dx, -2.5));
+    assert_ne!(drawn, -2.5);
+    for bad in ["nan", "200"] {
+        let args = with(&["--rotation", bad]);
+        fails(
+            &args.iter().map(String::as_str).collect::<Vec<_>>(),
+            "--rotation",
+        );
+    }
+    let args: Vec<String> = with(&["--rig", "folder:/nonexistent", "--rotation", "1"]);
+    fails(
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        "only applies to the virtual rig",
+    );
+}
+
+#[test]
 fn bad_input_exits_2_naming_the_culprit() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.abtf");

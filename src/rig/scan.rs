@@ -1106,10 +1106,15 @@ pub fn sim_identity(
     part_id: &str,
     seed: u64,
     defects: &[String],
+    rotation_deg: Option<f64>,
 ) -> ScanIdentity {
     let mut detail = toml::Table::new();
     // A string: TOML integers stop at i64::MAX.
     detail.insert("seed".into(), toml::Value::String(seed.to_string()));
+    if let Some(r) = rotation_deg {
+        // Only when given, so that folders kept before the option resume.
+        detail.insert("rotation_deg".into(), toml::Value::Float(r));
+    }
     detail.insert(
         "defects".into(),
         toml::Value::Array(defects.iter().cloned().map(toml::Value::String).collect()),
