@@ -7,7 +7,7 @@ use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::profile::{Profile, Resample, SituationSelection};
 use abtf_inspect::rig::FrameSource;
 use abtf_inspect::rig::folder::{FolderRig, TeeSource};
-use abtf_inspect::rig::sim::{DefectSpec, Placement, SimRig};
+use abtf_inspect::rig::sim::{DefectSpec, Placement, SimRig, rotation_across_tolerance};
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -623,17 +623,19 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     // built (docs/golden-format.md): a sample turned within their range
     // needs no azimuth compensation. Their shifts, drift and noise are
     // the seeds'.
-    let good_count = 4u64;
-    let max_rot = profile.sim.placement_rotation_deg;
+    let good_count = 4usize;
     let mut good = Vec::new();
-    for seed in 1..=good_count {
-        let part = format!("GOOD-{seed}");
+    for k in 1..=good_count {
+        let part = format!("GOOD-{k}");
         let path = dir.join(format!("{part}.abtf"));
-        let rotation = max_rot * (2.0 * (seed - 1) as f64 / (good_count - 1) as f64 - 1.0);
         let sim_part = SimPart {
-            seed,
+            seed: k as u64,
             defects: &[],
-            rotation_deg: Some(rotation),
+            rotation_deg: Some(rotation_across_tolerance(
+                profile.sim.placement_rotation_deg,
+                k,
+                good_count,
+            )),
         };
         let r = scan(&profile, &part, "sim", sim_part, None, None, &path, false)?;
         print_build(&r);

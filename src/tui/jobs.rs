@@ -23,7 +23,7 @@ use crate::image_buf::ImageF32;
 use crate::inspect::{CompareError, CompareOptions, Verdict, compare};
 use crate::profile::Profile;
 use crate::rig::folder::FolderRig;
-use crate::rig::sim::{DefectSpec, SimRig};
+use crate::rig::sim::{DefectSpec, Placement, SimRig, rotation_across_tolerance};
 use crate::rig::{CaptureGeometry, FrameInfo, FrameSource, RigError};
 use image::RgbaImage;
 use std::path::{Path, PathBuf};
@@ -423,18 +423,28 @@ enum ScanEnd {
     Failed(String),
 }
 
-/// Scan `part_id` on the virtual rig into `out`, reporting progress.
+/// Scan `part_id` on the virtual rig into `out`, reporting progress; with
+/// `rotation_deg` the part lies turned so instead of as the seed draws it.
+#[allow(clippy::too_many_arguments, reason = "one scan's inputs")]
 fn scan_virtual(
     profile: &Profile,
     part_id: &str,
     seed: u64,
+    rotation_deg: Option<f64>,
     defects: Vec<DefectSpec>,
     out: &Path,
     cancel: &AtomicBool,
     tx: &Sender<JobMsg>,
 ) -> Result<(), ScanEnd> {
-    let sim = SimRig::new(profile, part_id, seed, defects)
+    let mut sim = SimRig::new(profile, part_id, seed, defects)
         .map_err(|e| ScanEnd::Failed(format!("virtual rig: {e}")))?;
+    if let Some(r) = rotation_deg {
+        let drawn = sim.placement();
+        sim = sim.with_placement(Placement {
+            rotation_deg: r,
+            ..drawn
+        });
+    }
     scan_from(&sim, profile, part_id, out, cancel, tx)
 }
 
@@ -554,6 +564,7 @@ fn inspect(
                 &profile,
                 &req.part_id,
                 seed_of(&req.part_id),
+                None,
                 defects,
                 &scan_path,
                 cancel,
@@ -894,7 +905,22 @@ fn build_new_golden(
         }));
         let path = dir.join(format!("{part}.abtf"));
         let scanned = match folders.get(k - 1) {
-            None => scan_virtual(&profile, &part, k as u64, vec![], &path, cancel, tx),
+            // Laid across the placement tolerance, as a golden model
+            // should be built (docs/golden-format.md).
+            None => {
+                let rotation =
+                    rotation_across_tolerance(profile.sim.placement_rotation_deg, k, count);
+                scan_virtual(
+                    &profile,
+                    &part,
+                    k as u64,
+                    Some(rotation),
+                    vec![],
+                    &path,
+                    cancel,
+                    tx,
+                )
+            }
             Some((name, folder)) => match FolderRig::open(folder, Some(&profile)) {
                 Ok(rig) => scan_from(&rig, &profile, name, &path, cancel, tx),
                 Err(e) => Err(ScanEnd::Failed(format!(

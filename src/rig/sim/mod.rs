@@ -107,6 +107,18 @@ const MATERIAL_SALT: u64 = 0x6d61_7465_7269_616c;
 const SS_SIDE: usize = 4;
 const SS: usize = SS_SIDE * SS_SIDE;
 
+/// The rotation of the `k`-th (1-based) of `n` good parts laid evenly
+/// across the placement tolerance `±max_deg` (−max and +max at the ends),
+/// as a golden model should be built: a sample turned within the parts'
+/// range needs no azimuth compensation. One part lies at 0°.
+pub fn rotation_across_tolerance(max_deg: f64, k: usize, n: usize) -> f64 {
+    if n < 2 {
+        return 0.0;
+    }
+    let t = (k.clamp(1, n) - 1) as f64 / (n - 1) as f64;
+    max_deg * (2.0 * t - 1.0)
+}
+
 /// The material seed of a profile: FNV-1a of its name, mixed. Parts scanned
 /// with one profile share the material texture whatever their part seed.
 pub fn material_seed_for(profile_name: &str) -> u64 {

@@ -548,3 +548,30 @@ fn dent_wall_facing_the_led_is_bright_at_every_turn() {
         );
     }
 }
+
+#[test]
+fn golden_parts_lie_evenly_across_the_placement_tolerance() {
+    let r: Vec<f64> = (1..=4)
+        .map(|k| rotation_across_tolerance(3.0, k, 4))
+        .collect();
+    let want = [-3.0, -1.0, 1.0, 3.0];
+    for (a, b) in r.iter().zip(want) {
+        assert!((a - b).abs() < 1e-12, "{r:?}");
+    }
+    assert_eq!(rotation_across_tolerance(3.0, 1, 1), 0.0);
+    assert_eq!(rotation_across_tolerance(3.0, 9, 3), 3.0);
+    // A part laid so keeps the seed's shift.
+    let p = profile("coated-plastic");
+    let drawn = SimRig::new(&p, "A", 5, vec![]).unwrap().placement();
+    let laid = SimRig::new(&p, "A", 5, vec![])
+        .unwrap()
+        .with_placement(Placement {
+            rotation_deg: -3.0,
+            ..drawn
+        })
+        .placement();
+    assert_eq!(
+        (laid.dx_px, laid.dy_px, laid.rotation_deg),
+        (drawn.dx_px, drawn.dy_px, -3.0)
+    );
+}
