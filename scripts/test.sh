@@ -9,7 +9,8 @@
 #   python3-numpy       the peer baseline of `bench` (tests/bench.rs checks it agrees)
 #
 # When the packages are present, the tests that need them are required to run
-# (ABTF_REQUIRE_GPU_ADAPTER, ABTF_REQUIRE_BROWSER, ABTF_REQUIRE_TMUX); without them those tests
+# (ABTF_REQUIRE_GPU_ADAPTER, ABTF_REQUIRE_BROWSER, ABTF_REQUIRE_TMUX,
+# ABTF_REQUIRE_NUMPY); without them those tests
 # print a notice and pass, so a developer machine without root still works.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,7 +24,12 @@ command -v python3 >/dev/null 2>&1 || need+=(python3)
 have_lavapipe || need+=(mesa-vulkan-drivers)
 have_chromium || need+=(chromium)
 have_tmux || need+=(tmux)
-python3 -c 'import numpy' >/dev/null 2>&1 || need+=(python3-numpy)
+# The system interpreter too: a pyenv or venv python3 ahead on PATH lacks
+# the Debian package (bench looks for numpy in both, src/bench/numpy.rs).
+have_numpy() {
+  python3 -c 'import numpy' >/dev/null 2>&1 || { [ -x /usr/bin/python3 ] && /usr/bin/python3 -c 'import numpy' >/dev/null 2>&1; }
+}
+have_numpy || need+=(python3-numpy)
 if [ ${#need[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     apt-get update -qq
@@ -36,5 +42,6 @@ command -v python3 >/dev/null 2>&1 || { echo "scripts/test.sh: python3 is requir
 if have_lavapipe; then export ABTF_REQUIRE_GPU_ADAPTER=1; fi
 if have_chromium; then export ABTF_REQUIRE_BROWSER=1; fi
 if have_tmux; then export ABTF_REQUIRE_TMUX=1; fi
+if have_numpy; then export ABTF_REQUIRE_NUMPY=1; fi
 
 cargo test --locked "$@"

@@ -64,6 +64,11 @@ fn bench_writes_the_page_and_one_csv_per_knob() {
     assert!(numpy.contains("ours: scoring stage"), "{numpy}");
     let summary = read(&out.join("summary.md"));
     if summary.contains("Peer baseline skipped") {
+        // scripts/test.sh sets this where an interpreter imports numpy.
+        assert!(
+            std::env::var_os("ABTF_REQUIRE_NUMPY").is_none(),
+            "ABTF_REQUIRE_NUMPY is set but the NumPy baseline was skipped: {summary}"
+        );
         eprintln!("notice: NumPy is not installed; the baseline was skipped");
         assert!(html.contains("Peer baseline skipped"));
     } else {

@@ -194,8 +194,9 @@ pub struct BenchConfig {
     pub knobs: Vec<Knob>,
     /// Profile of the NumPy baseline's data.
     pub numpy_profile: Profile,
-    /// The Python interpreter for the baseline.
-    pub python: String,
+    /// The Python interpreter for the baseline; `None`: the first of
+    /// [`numpy::PYTHON_CANDIDATES`] that imports numpy.
+    pub python: Option<String>,
     /// Also run the numerical stability suite at its long sizes.
     pub stress: bool,
     /// Keep the scanned ABTFs and golden models (`work/`).
@@ -228,7 +229,7 @@ impl BenchConfig {
             repeats: 5,
             knobs: Knob::ALL.to_vec(),
             numpy_profile: builtin("default")?,
-            python: "python3".into(),
+            python: None,
             stress: false,
             keep_work: false,
         })
@@ -480,9 +481,10 @@ pub struct BenchArgs {
     /// full: default).
     #[arg(long)]
     pub numpy_profile: Option<String>,
-    /// Python interpreter with NumPy for the baseline.
-    #[arg(long, default_value = "python3")]
-    pub python: String,
+    /// Python interpreter with NumPy for the baseline (default: the first of
+    /// python3 on PATH and /usr/bin/python3 that imports numpy).
+    #[arg(long)]
+    pub python: Option<String>,
     /// Timing repeats (medians are reported).
     #[arg(long)]
     pub repeats: Option<usize>,

@@ -128,6 +128,8 @@ pub struct NumpyOutcome {
     pub exported_mib: f64,
     pub numpy_version: Option<String>,
     pub python_version: Option<String>,
+    /// The interpreter that ran the script.
+    pub python: Option<String>,
     pub numpy_load_s: Option<f64>,
     pub numpy_compute_s: Option<f64>,
     /// Compare's first-pass scorer (fused for one channel), all threads.
@@ -233,6 +235,13 @@ impl NumpyOutcome {
         ]);
         if let Some(why) = &self.skipped {
             t.notes.push(format!("NumPy baseline skipped: {why}"));
+        }
+        if let (Some(p), None) = (&self.python, &self.skipped) {
+            t.notes.push(format!(
+                "NumPy side: {p} (Python {}, NumPy {}).",
+                self.python_version.as_deref().unwrap_or("?"),
+                self.numpy_version.as_deref().unwrap_or("?")
+            ));
         }
         if let Some(a) = &self.agreement {
             t.notes.push(format!(
@@ -367,11 +376,15 @@ pub fn run(
             score_stage(d)
         }
     };
-    let numpy = numpy_available(&cfg.python);
+    let numpy = find_numpy_python(cfg.python.as_deref());
+    let python = match &numpy {
+        Ok((python, _)) => python.clone(),
+        Err(_) => String::new(),
+    };
     let (mut t_stage, mut t_1t, mut t_plane) = (Vec::new(), Vec::new(), Vec::new());
     let mut t_numpy = Vec::new();
     let mut numpy_load = Vec::new();
-    let mut skipped = numpy.as_ref().err().cloned();
+    let mut skipped = numpy.err();
     let mut ours = None;
     let mut plane_result = None;
     let mut script_result = None;
@@ -386,7 +399,7 @@ pub fn run(
         plane_result = Some(score_stage(&data));
         t_plane.push(t.elapsed().as_secs_f64());
         if skipped.is_none() {
-            match run_script(&cfg.python, &script, &export_dir) {
+            match run_script(&python, &script, &export_dir) {
                 Ok(r) => {
                     if let Some(m) = median(&r.compute_s) {
                         t_numpy.push(m);
@@ -421,6 +434,7 @@ pub fn run(
     if let (Some(res), None) = (&script_result, &outcome.skipped) {
         outcome.numpy_version = res.numpy_version.clone();
         outcome.python_version = res.python_version.clone();
+        outcome.python = Some(python.clone());
         outcome.numpy_load_s = median(&numpy_load);
         outcome.numpy_compute_s = median(&t_numpy);
         let mut a = agree(&export_dir, res, &sit, &acc, h * w)?;
@@ -477,6 +491,29 @@ fn run_script(python: &str, script: &Path, dir: &Path) -> Result<ScriptResult, S
         ));
     }
     read_result(dir).map_err(|e| e.to_string())
+}
+
+/// Interpreters tried in turn when `bench --python` is not given: the
+/// `python3` on PATH first, then the system's (a pyenv or venv `python3`
+/// ahead on PATH often lacks the Debian package `python3-numpy`).
+pub const PYTHON_CANDIDATES: [&str; 2] = ["python3", "/usr/bin/python3"];
+
+/// The interpreter that imports numpy and numpy's version: `requested`
+/// only when given, else the first of [`PYTHON_CANDIDATES`] that does; the
+/// error says why each was refused.
+pub fn find_numpy_python(requested: Option<&str>) -> Result<(String, String), String> {
+    let candidates: Vec<&str> = match requested {
+        Some(p) => vec![p],
+        None => PYTHON_CANDIDATES.to_vec(),
+    };
+    let mut why = Vec::new();
+    for p in candidates {
+        match numpy_available(p) {
+            Ok(v) => return Ok((p.to_string(), v)),
+            Err(e) => why.push(e),
+        }
+    }
+    Err(why.join("; "))
 }
 
 /// Whether `python` runs and imports numpy (its version).
