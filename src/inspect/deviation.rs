@@ -48,6 +48,9 @@ pub const POOL_RADII: [usize; 4] = [2, 4, 8, 16];
 /// A pooling window must hold at least this many degrees of freedom
 /// (Σ (n − 1) over its pixels) to be used.
 pub const MIN_POOL_DOF: f64 = 16.0;
+/// Windows tried for the *full-coverage* pooled variance of a pixel that
+/// fewer golden parts cover than the model holds (radius in pixels).
+pub const FULL_POOL_RADII: [usize; 5] = [4, 8, 16, 32, 64];
 
 /// The spread the z-score divides by, from the golden statistics.
 ///
@@ -71,6 +74,18 @@ pub const MIN_POOL_DOF: f64 = 16.0;
 /// edge, a highlight border) from being judged by its calmer neighbours;
 /// `(1 + 1/n)` is the predictive variance of a new part given a mean of n
 /// parts (the mean's own error).
+///
+/// Where fewer parts cover a pixel than the model holds (the frame's edge,
+/// beyond some parts' placements), its neighbours' variance is that of the
+/// same few parts, which can be far below the variance of all of them: good
+/// parts laid across the placement tolerance differ most between the
+/// extremes, and an edge covered only by the parts near one extreme looked
+/// twice as deviant as the interior (the default demo's damaged part: mean
+/// score 3.1 along the bottom edge against 1.6, a false 1.1 mm² region).
+/// Such a pixel also takes `s²_full`, the variance pooled over the nearest
+/// window ([`FULL_POOL_RADII`], at least [`MIN_POOL_DOF`]) of pixels that
+/// every part covers, into the maximum. Pixels every part covers are
+/// unchanged.
 #[derive(Debug, Clone)]
 pub struct SpreadModel {
     w: usize,
@@ -84,6 +99,13 @@ pub struct SpreadModel {
     /// Summed-area-table indices of the window corners (x0y0, x1y0, x0y1,
     /// x1y1), per pixel.
     corners: Vec<[u32; 4]>,
+    /// Pixels every part covers (count = the largest count); empty when
+    /// every pixel is such or the model has fewer than two parts.
+    full: Vec<bool>,
+    /// Per pixel covered by fewer parts: 1 / Σ (n − 1) over its
+    /// full-coverage window (0: none) and that window's corners.
+    inv_dof_full: Vec<f64>,
+    corners_full: Vec<[u32; 4]>,
     /// The golden floor variance as `a + b·max(x, 0) + c·x²` (see
     /// [`floor_coefficients`]).
     floor: [f64; 3],
@@ -140,10 +162,42 @@ impl SpreadModel {
                 }
             }
         }
+        // Full-coverage pools for the pixels fewer parts cover.
+        let n_max = count.iter().copied().max().unwrap_or(0);
+        let partial = n_max >= 2 && count.iter().any(|&c| c > 0 && c < n_max);
+        let (mut full, mut inv_dof_full, mut corners_full) = (Vec::new(), Vec::new(), Vec::new());
+        if partial {
+            full = count.iter().map(|&c| c == n_max).collect();
+            let mut sat_full = Vec::new();
+            let dof = f64::from(n_max - 1);
+            integral(w, h, |p| if full[p] { dof } else { 0.0 }, &mut sat_full);
+            inv_dof_full = vec![0.0; n];
+            corners_full = vec![[0u32; 4]; n];
+            for y in 0..h {
+                for x in 0..w {
+                    let p = y * w + x;
+                    if full[p] || count[p] == 0 {
+                        continue;
+                    }
+                    for &r in &FULL_POOL_RADII {
+                        let c = window_corners(w, h, x, y, r);
+                        let d = box_sum(&sat_full, c);
+                        if d >= MIN_POOL_DOF {
+                            inv_dof_full[p] = 1.0 / d;
+                            corners_full[p] = c;
+                            break;
+                        }
+                    }
+                }
+            }
+        }
         Self {
             w,
             h,
             ch: channels,
+            full,
+            inv_dof_full,
+            corners_full,
             inv_nm1: count
                 .iter()
                 .map(|&n| if n < 2 { 0.0 } else { 1.0 / (n - 1) as f32 })
@@ -155,18 +209,45 @@ impl SpreadModel {
         }
     }
 
-    /// The summed-area table of channel `k` of an M2 plane (interleaved),
-    /// read through `m2(sample index)`.
+    /// The summed-area tables of channel `k` of an M2 plane (interleaved),
+    /// read through `m2(sample index)`: of every pixel's M2, then (when some
+    /// pixels are covered by fewer parts) of the M2 of the pixels every part
+    /// covers.
     pub fn m2_table(&self, k: usize, m2: impl Fn(usize) -> f32, out: &mut Vec<f64>) {
         let ch = self.ch;
         integral(self.w, self.h, |p| f64::from(m2(p * ch + k)), out);
+        if !self.full.is_empty() {
+            let mut masked = Vec::new();
+            let full = &self.full;
+            integral(
+                self.w,
+                self.h,
+                |p| {
+                    if full[p] {
+                        f64::from(m2(p * ch + k))
+                    } else {
+                        0.0
+                    }
+                },
+                &mut masked,
+            );
+            out.extend_from_slice(&masked);
+        }
     }
 
     /// The spread of pixel `p` (one channel) from its mean, its M2 and the
-    /// channel's M2 summed-area table.
+    /// channel's [`Self::m2_table`].
     #[inline]
     pub fn spread_at(&self, p: usize, mean: f32, m2: f32, table: &[f64]) -> f32 {
-        let pooled = (box_sum(table, self.corners[p]) * self.inv_dof[p]).max(0.0) as f32;
+        let sat = (self.w + 1) * (self.h + 1);
+        let mut pooled =
+            (box_sum(&table[..sat], self.corners[p]) * self.inv_dof[p]).max(0.0) as f32;
+        if let Some(&inv) = self.inv_dof_full.get(p)
+            && inv > 0.0
+        {
+            let full = (box_sum(&table[sat..], self.corners_full[p]) * inv).max(0.0) as f32;
+            pooled = pooled.max(full);
+        }
         let local = (m2 * self.inv_nm1[p]).max(0.0);
         let [a, b, c] = self.floor;
         let x = f64::from(mean);
@@ -960,6 +1041,57 @@ mod tests {
             bit_depth: 12,
             relative_floor: 0.02,
             storage_step: 0.0,
+        }
+    }
+
+    #[test]
+    fn an_edge_fewer_parts_cover_takes_the_variance_of_all_parts() {
+        let (w, h) = (64u32, 32u32);
+        let n = (w * h) as usize;
+        // Four parts everywhere except a strip at the right that only two
+        // cover, and those two agree better (variance 1) than all four do
+        // (variance 9): the strip's pooled estimate is the pair's alone.
+        let count: Vec<u32> = (0..n).map(|p| if p % 64 >= 56 { 2 } else { 4 }).collect();
+        let m2: Vec<f32> = count
+            .iter()
+            .map(|&c| if c == 4 { 27.0 } else { 1.0 })
+            .collect();
+        let mean = vec![1.0f32; n];
+        let floor = noise().variance(1.0);
+        assert!(floor < 0.1, "floor {floor}");
+        let model = SpreadModel::new(&count, w, h, 1, noise());
+        let mut out = vec![0f32; n];
+        model.spread_plane(&mean, &m2, &mut out, &mut Vec::new());
+        let at = |x: usize, y: usize| out[y * 64 + x];
+        // The strip: the variance of all parts, times 1 + 1/2.
+        for x in [56, 60, 63] {
+            let want = (9.0f32 * 1.5).sqrt();
+            assert!(
+                (at(x, 16) - want).abs() < 1e-4,
+                "x {x}: {} vs {want}",
+                at(x, 16)
+            );
+        }
+        // The interior is unchanged: its own (= pooled) variance × 1.25.
+        assert!(
+            (at(20, 16) - (9.0f32 * 1.25).sqrt()).abs() < 1e-4,
+            "{}",
+            at(20, 16)
+        );
+        // A model every part covers everywhere builds no second table.
+        let even = SpreadModel::new(&vec![4; n], w, h, 1, noise());
+        let mut table = Vec::new();
+        even.m2_table(0, |i| m2[i], &mut table);
+        assert_eq!(table.len(), (w as usize + 1) * (h as usize + 1));
+        // spread_at through the two tables agrees with spread_plane.
+        model.m2_table(0, |i| m2[i], &mut table);
+        assert_eq!(table.len(), 2 * (w as usize + 1) * (h as usize + 1));
+        for p in 0..n {
+            assert_eq!(
+                model.spread_at(p, mean[p], m2[p], &table),
+                out[p],
+                "pixel {p}"
+            );
         }
     }
 
