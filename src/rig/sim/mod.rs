@@ -110,13 +110,20 @@ const SS: usize = SS_SIDE * SS_SIDE;
 /// The rotation of the `k`-th (1-based) of `n` good parts laid evenly
 /// across the placement tolerance `±max_deg` (−max and +max at the ends),
 /// as a golden model should be built: a sample turned within the parts'
-/// range needs no azimuth compensation. One part lies at 0°.
+/// range needs no azimuth compensation. The parts come from the centre
+/// outwards (n = 4: −max/3, +max/3, −max, +max), so that the first, the
+/// golden model's reference, is one nearest 0° and a sample anywhere in the
+/// tolerance lies at most max + max/(n − 1) from it (registration on
+/// brushed steel is less exact beyond about 3°). One part lies at 0°.
 pub fn rotation_across_tolerance(max_deg: f64, k: usize, n: usize) -> f64 {
     if n < 2 {
         return 0.0;
     }
-    let t = (k.clamp(1, n) - 1) as f64 / (n - 1) as f64;
-    max_deg * (2.0 * t - 1.0)
+    // Symmetric numerators, so that ±r are exact negatives of each other.
+    let at = |j: usize| max_deg * ((2 * j) as f64 - (n - 1) as f64) / (n - 1) as f64;
+    let mut order: Vec<f64> = (0..n).map(at).collect();
+    order.sort_by(|a, b| a.abs().total_cmp(&b.abs()).then(a.total_cmp(b)));
+    order[k.clamp(1, n) - 1]
 }
 
 /// The material seed of a profile: FNV-1a of its name, mixed. Parts scanned

@@ -554,10 +554,15 @@ fn golden_parts_lie_evenly_across_the_placement_tolerance() {
     let r: Vec<f64> = (1..=4)
         .map(|k| rotation_across_tolerance(3.0, k, 4))
         .collect();
-    let want = [-3.0, -1.0, 1.0, 3.0];
+    // From the centre outwards: the first (the reference) nearest 0°.
+    let want = [-1.0, 1.0, -3.0, 3.0];
     for (a, b) in r.iter().zip(want) {
         assert!((a - b).abs() < 1e-12, "{r:?}");
     }
+    let five: Vec<f64> = (1..=5)
+        .map(|k| rotation_across_tolerance(3.0, k, 5))
+        .collect();
+    assert_eq!(five, [0.0, -1.5, 1.5, -3.0, 3.0]);
     assert_eq!(rotation_across_tolerance(3.0, 1, 1), 0.0);
     assert_eq!(rotation_across_tolerance(3.0, 9, 3), 3.0);
     // A part laid so keeps the seed's shift.
