@@ -477,6 +477,15 @@ fn extend_equals_all_at_once() {
         "extension keeps the creation time"
     );
     compare_models(&all, &ext_m);
+    // The stored sensitivity `auto:N` selects by is what the planes give,
+    // bit for bit, after a build and after an extension.
+    for model in [&all, &ext_m] {
+        let every: Vec<usize> = (0..model.situation_count()).collect();
+        let stored = model.stored_sensitivity().expect("golden.json sensitivity");
+        let read = abtf_inspect::inspect::select::sensitivity_from_planes(model, &every).unwrap();
+        assert_eq!(stored, read.as_slice());
+        assert!(stored.iter().any(|&q| q > 0.0), "{stored:?}");
+    }
     // Every output is finite and counts are at least 1 (the reference
     // covers every pixel); the spread never drops below the floor.
     let spp = all.samples_per_plane();

@@ -397,6 +397,8 @@ struct Work {
     out_spread: Vec<f32>,
     /// The spread model's summed-area table.
     table: Vec<f64>,
+    /// Scratch of the plane's sensitivity.
+    ratios: Vec<f32>,
 }
 
 impl Work {
@@ -415,6 +417,7 @@ impl Work {
             out_lo: vec![0.0; spp],
             out_spread: vec![0.0; spp],
             table: Vec::new(),
+            ratios: Vec::new(),
             out_m2: vec![0.0; spp],
         }
     }
@@ -733,8 +736,10 @@ pub(crate) fn run(
             },
             parts: new_parts.clone(),
             registration_image: kind,
+            sensitivity: None,
         },
     };
+    let mut info = info;
     if u32::try_from(info.part_count).is_err() {
         return Err(GoldenError::Options(format!(
             "{} parts exceed the 2^32 - 1 a model can count",
@@ -776,6 +781,10 @@ pub(crate) fn run(
 
     let situations = frame.situations.len();
     let planes_done = AtomicUsize::new(0);
+    // Per plane, the sensitivity `auto:N` selects by (f64 bits).
+    let sensitivity: Vec<std::sync::atomic::AtomicU64> = (0..situations)
+        .map(|_| std::sync::atomic::AtomicU64::new(0))
+        .collect();
     progress(&GoldenProgress::Planes {
         done: 0,
         total: situations,
@@ -869,6 +878,13 @@ pub(crate) fn run(
             m2_w.write_plane(i, &w.out_m2)?;
             spread_model.spread_plane(&w.out_mean, &w.out_m2, &mut w.out_spread, &mut w.table);
             spread_w.write_plane(i, &w.out_spread)?;
+            let q = crate::inspect::select::plane_sensitivity(
+                |k| w.out_mean[k],
+                Some(|k: usize| w.out_spread[k]),
+                w.out_mean.len(),
+                &mut w.ratios,
+            );
+            sensitivity[i].store(q.to_bits(), Ordering::Relaxed);
             let d = planes_done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(&GoldenProgress::Planes {
                 done: d,
@@ -882,6 +898,12 @@ pub(crate) fn run(
     m2_w.finish()?;
     spread_w.finish()?;
     let accumulate_seconds = accumulate_start.elapsed().as_secs_f64();
+    info.sensitivity = Some(
+        sensitivity
+            .iter()
+            .map(|q| f64::from_bits(q.load(Ordering::Relaxed)))
+            .collect(),
+    );
     let json = serde_json::to_vec_pretty(&info)
         .map_err(|e| GoldenError::Options(format!("golden.json cannot be serialized: {e}")))?;
     write_synced(&tmp.path.join(INFO_FILE), &json)?;

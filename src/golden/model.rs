@@ -107,6 +107,13 @@ pub struct GoldenInfo {
     /// reference's). New key (session 3); models without it are `mean`.
     #[serde(default = "legacy_registration_image")]
     pub registration_image: RegistrationImage,
+    /// Per situation (plane order) the sensitivity `auto:N` selects by
+    /// (`inspect::select::plane_sensitivity` of the mean and the stored
+    /// spread), written with the spread so that a comparison need not read
+    /// every plane to choose. New key (session 5); without it (older models)
+    /// a comparison computes it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensitivity: Option<Vec<f64>>,
 }
 
 /// What a model written before the key holds.
@@ -356,6 +363,15 @@ impl GoldenModel {
 
     pub(crate) fn spread_reader(&self) -> Option<&AbtfReader> {
         self.spread.as_ref()
+    }
+
+    /// The stored per-situation sensitivity (`golden.json` → `sensitivity`),
+    /// when it holds one value per situation.
+    pub fn stored_sensitivity(&self) -> Option<&[f64]> {
+        self.info
+            .sensitivity
+            .as_deref()
+            .filter(|s| s.len() == self.situation_count() && s.iter().all(|v| v.is_finite()))
     }
 
     /// The folder of the model.

@@ -22,39 +22,76 @@ const SENSITIVITY_SAMPLES: usize = 4096;
 /// Situations of one θ within this (degrees) form a ring.
 const RING_TOL_DEG: f64 = 1e-3;
 
-/// Per situation of `candidates`, the median over (sampled) pixels of
-/// golden mean / spread, or 0 where nothing is measurable.
+/// The sensitivity of one plane: the median over (sampled) pixels of
+/// golden mean / spread, 0 where nothing is measurable. `mean(k)` and
+/// `spread(k)` read sample `k` of `samples`; without a spread (the raw M2
+/// of a one-part model is 0) the mean alone (brighter situations are more
+/// sensitive under a relative noise floor). `ratios` is scratch.
+pub fn plane_sensitivity(
+    mean: impl Fn(usize) -> f32,
+    spread: Option<impl Fn(usize) -> f32>,
+    samples: usize,
+    ratios: &mut Vec<f32>,
+) -> f64 {
+    let stride = samples.div_ceil(SENSITIVITY_SAMPLES).max(1);
+    ratios.clear();
+    for k in (0..samples).step_by(stride) {
+        let m = mean(k);
+        let sd = spread.as_ref().map_or(1.0, |s| s(k));
+        let r = m / sd;
+        if m > 0.0 && sd > 0.0 && r.is_finite() {
+            ratios.push(r);
+        }
+    }
+    if ratios.is_empty() {
+        return 0.0;
+    }
+    let mid = ratios.len() / 2;
+    let (_, &mut med, _) = ratios.select_nth_unstable_by(mid, f32::total_cmp);
+    f64::from(med)
+}
+
+/// Per situation of `candidates`, [`plane_sensitivity`]: from `golden.json`
+/// where the model stores it (built since session 5), else read from the
+/// mean and spread planes (which verifies every plane's checksum: 0.07 s
+/// on one thread for a `default.toml` model, 0.03 s on two).
 pub fn sensitivity(golden: &GoldenModel, candidates: &[usize]) -> Result<Vec<f64>, AbtfError> {
+    if let Some(stored) = golden.stored_sensitivity() {
+        return Ok(candidates
+            .iter()
+            .map(|&i| stored.get(i).copied().unwrap_or(0.0))
+            .collect());
+    }
+    sensitivity_from_planes(golden, candidates)
+}
+
+/// [`sensitivity`] read from the mean and spread planes, whatever
+/// `golden.json` stores (bit-identical to what the builder stores: the
+/// same f32 values, the same samples).
+pub fn sensitivity_from_planes(
+    golden: &GoldenModel,
+    candidates: &[usize],
+) -> Result<Vec<f64>, AbtfError> {
+    use rayon::prelude::*;
     let spp = golden.mean_reader().samples_per_plane();
-    let stride = spp.div_ceil(SENSITIVITY_SAMPLES).max(1);
-    let mut ratios = Vec::with_capacity(SENSITIVITY_SAMPLES);
     candidates
-        .iter()
-        .map(|&i| {
-            let mv = PlaneView::open(golden.mean_reader(), i)?;
-            let sv = match golden.spread_reader() {
-                Some(r) => Some(PlaneView::open(r, i)?),
-                None => None,
-            };
-            ratios.clear();
-            for k in (0..spp).step_by(stride) {
-                let m = mv.get(k);
-                // Without a stored spread, the raw M2 of a one-part model is 0:
-                // use the mean alone (brighter situations are more sensitive
-                // under a relative noise floor).
-                let sd = sv.as_ref().map_or(1.0, |v| v.get(k));
-                let r = m / sd;
-                if m > 0.0 && sd > 0.0 && r.is_finite() {
-                    ratios.push(r);
-                }
-            }
-            if ratios.is_empty() {
-                return Ok(0.0);
-            }
-            let mid = ratios.len() / 2;
-            let (_, &mut med, _) = ratios.select_nth_unstable_by(mid, f32::total_cmp);
-            Ok(f64::from(med))
-        })
+        .par_iter()
+        .map_init(
+            || Vec::with_capacity(SENSITIVITY_SAMPLES),
+            |ratios, &i| {
+                let mv = PlaneView::open(golden.mean_reader(), i)?;
+                let sv = match golden.spread_reader() {
+                    Some(r) => Some(PlaneView::open(r, i)?),
+                    None => None,
+                };
+                Ok(plane_sensitivity(
+                    |k| mv.get(k),
+                    sv.as_ref().map(|v| move |k: usize| v.get(k)),
+                    spp,
+                    ratios,
+                ))
+            },
+        )
         .collect()
 }
 
