@@ -7,7 +7,7 @@ use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::profile::{Profile, Resample, SituationSelection};
 use abtf_inspect::rig::FrameSource;
 use abtf_inspect::rig::folder::{FolderRig, TeeSource};
-use abtf_inspect::rig::sim::{DefectSpec, Placement, SimRig, rotation_across_tolerance};
+use abtf_inspect::rig::sim::{DefectSpec, SimRig, rotation_across_tolerance};
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -453,11 +453,7 @@ fn scan(
             if !r.is_finite() || r.abs() > 180.0 {
                 bail!("--rotation {r}: must be finite, within [-180, 180] degrees");
             }
-            let drawn = sim.placement();
-            sim = sim.with_placement(Placement {
-                rotation_deg: r,
-                ..drawn
-            });
+            sim = sim.with_rotation(r);
         }
         let placement = sim.placement();
         let mut opts = opts;
@@ -619,10 +615,10 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
     );
 
     // The good parts are laid on the turntable turned across the placement
-    // tolerance (-max, -max/3, +max/3, +max), as a golden model should be
-    // built (docs/golden-format.md): a sample turned within their range
-    // needs no azimuth compensation. Their shifts, drift and noise are
-    // the seeds'.
+    // tolerance, centre outwards (-max/3, +max/3, -max, +max: the first, the
+    // reference, nearest 0°), as a golden model should be built
+    // (docs/golden-format.md): a sample turned within their range needs no
+    // azimuth compensation. Their shifts, drift and noise are the seeds'.
     let good_count = 4usize;
     let mut good = Vec::new();
     for k in 1..=good_count {

@@ -376,15 +376,13 @@ pub fn run(
             score_stage(d)
         }
     };
-    let numpy = find_numpy_python(cfg.python.as_deref());
-    let python = match &numpy {
-        Ok((python, _)) => python.clone(),
-        Err(_) => String::new(),
+    let (python, mut skipped) = match find_numpy_python(cfg.python.as_deref()) {
+        Ok((python, _)) => (python, None),
+        Err(why) => (String::new(), Some(why)),
     };
     let (mut t_stage, mut t_1t, mut t_plane) = (Vec::new(), Vec::new(), Vec::new());
     let mut t_numpy = Vec::new();
     let mut numpy_load = Vec::new();
-    let mut skipped = numpy.err();
     let mut ours = None;
     let mut plane_result = None;
     let mut script_result = None;

@@ -713,7 +713,7 @@ pub(crate) fn run(
         .iter()
         .map(|p| storage_step_of(p.reader.header()))
         .fold(0.0, f64::max);
-    let info = match prior {
+    let mut info = match prior {
         Some(g) => {
             let mut info = g.info().clone();
             info.parts.extend(new_parts.iter().cloned());
@@ -739,7 +739,6 @@ pub(crate) fn run(
             sensitivity: None,
         },
     };
-    let mut info = info;
     if u32::try_from(info.part_count).is_err() {
         return Err(GoldenError::Options(format!(
             "{} parts exceed the 2^32 - 1 a model can count",

@@ -115,6 +115,12 @@ pub struct SpreadModel {
 fn integral(w: usize, h: usize, f: impl Fn(usize) -> f64, out: &mut Vec<f64>) {
     out.clear();
     out.resize((w + 1) * (h + 1), 0.0);
+    integral_into(w, h, f, out);
+}
+
+/// [`integral`] into `out` (`(w + 1) × (h + 1)` values, zero in its first
+/// row and column).
+fn integral_into(w: usize, h: usize, f: impl Fn(usize) -> f64, out: &mut [f64]) {
     for y in 0..h {
         let mut row = 0.0;
         for x in 0..w {
@@ -217,21 +223,17 @@ impl SpreadModel {
         let ch = self.ch;
         integral(self.w, self.h, |p| f64::from(m2(p * ch + k)), out);
         if !self.full.is_empty() {
-            let mut masked = Vec::new();
+            let sat = out.len();
+            out.resize(2 * sat, 0.0);
             let full = &self.full;
-            integral(
-                self.w,
-                self.h,
-                |p| {
-                    if full[p] {
-                        f64::from(m2(p * ch + k))
-                    } else {
-                        0.0
-                    }
-                },
-                &mut masked,
-            );
-            out.extend_from_slice(&masked);
+            let masked = |p: usize| {
+                if full[p] {
+                    f64::from(m2(p * ch + k))
+                } else {
+                    0.0
+                }
+            };
+            integral_into(self.w, self.h, masked, &mut out[sat..]);
         }
     }
 

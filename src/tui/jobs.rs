@@ -23,7 +23,7 @@ use crate::image_buf::ImageF32;
 use crate::inspect::{CompareError, CompareOptions, Verdict, compare};
 use crate::profile::Profile;
 use crate::rig::folder::FolderRig;
-use crate::rig::sim::{DefectSpec, Placement, SimRig, rotation_across_tolerance};
+use crate::rig::sim::{DefectSpec, SimRig, rotation_across_tolerance};
 use crate::rig::{CaptureGeometry, FrameInfo, FrameSource, RigError};
 use image::RgbaImage;
 use std::path::{Path, PathBuf};
@@ -439,11 +439,7 @@ fn scan_virtual(
     let mut sim = SimRig::new(profile, part_id, seed, defects)
         .map_err(|e| ScanEnd::Failed(format!("virtual rig: {e}")))?;
     if let Some(r) = rotation_deg {
-        let drawn = sim.placement();
-        sim = sim.with_placement(Placement {
-            rotation_deg: r,
-            ..drawn
-        });
+        sim = sim.with_rotation(r);
     }
     scan_from(&sim, profile, part_id, out, cancel, tx)
 }

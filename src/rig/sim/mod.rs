@@ -502,6 +502,17 @@ impl SimRig {
         self
     }
 
+    /// The same part turned by `rotation_deg` instead of the drawn rotation
+    /// (the drawn shift kept): `scan --rotation`, golden parts laid across
+    /// the placement tolerance.
+    pub fn with_rotation(self, rotation_deg: f64) -> Self {
+        let drawn = self.placement;
+        self.with_placement(Placement {
+            rotation_deg,
+            ..drawn
+        })
+    }
+
     /// The same part made of a differently seeded material texture (another
     /// batch or product); the default is [`material_seed_for`] the profile name.
     pub fn with_material_seed(mut self, material_seed: u64) -> Self {

@@ -570,10 +570,7 @@ fn golden_parts_lie_evenly_across_the_placement_tolerance() {
     let drawn = SimRig::new(&p, "A", 5, vec![]).unwrap().placement();
     let laid = SimRig::new(&p, "A", 5, vec![])
         .unwrap()
-        .with_placement(Placement {
-            rotation_deg: -3.0,
-            ..drawn
-        })
+        .with_rotation(-3.0)
         .placement();
     assert_eq!(
         (laid.dx_px, laid.dy_px, laid.rotation_deg),
