@@ -52,6 +52,16 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
+/// Metadata key (in `extra`) of what the build knew about the acquisition:
+/// per plane the factor from a reading (fraction of full scale) to the
+/// stored value, whether exposures and intensities were given, and the
+/// sensor the rig declared. Inspection derives its saturation and dark
+/// limits and its noise model from it (`docs/abtf-format.md`).
+pub const ACQUISITION_KEY: &str = "acquisition";
+/// Metadata key of the resolved profile's TOML text, when a profile was
+/// used: the golden model takes its settings from it, never by name.
+pub const PROFILE_TOML_KEY: &str = "profile_toml";
+
 /// Two situations closer than this (degrees, or unit-vector components) are one.
 const SAME_SITUATION_TOL: f64 = 1e-6;
 
@@ -64,6 +74,25 @@ pub struct BuildOptions {
     pub profile_name: String,
     /// Merged into the metadata's `extra` (after the build's own keys).
     pub extra_metadata: serde_json::Map<String, serde_json::Value>,
+}
+
+impl BuildOptions {
+    /// The profile's storage and back-rotation, its name, and its resolved
+    /// text in the metadata ([`PROFILE_TOML_KEY`]), so that a golden model
+    /// built from the part takes its settings from the file, not by name.
+    pub fn from_profile(profile: &crate::profile::Profile) -> Self {
+        let mut extra_metadata = serde_json::Map::new();
+        extra_metadata.insert(
+            PROFILE_TOML_KEY.into(),
+            serde_json::Value::String(profile.to_toml_string()),
+        );
+        Self {
+            sample_type: profile.acquisition.sample_type,
+            resample: profile.acquisition.resample,
+            profile_name: profile.name.clone(),
+            extra_metadata,
+        }
+    }
 }
 
 impl Default for BuildOptions {
@@ -397,6 +426,68 @@ impl BuildPlan {
     }
 }
 
+/// What an ABTF's metadata says about its acquisition ([`ACQUISITION_KEY`]),
+/// as read back; ABTFs written before it have none.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+pub struct AcquisitionRecord {
+    /// Per plane and channel: stored value = reading × gain (a reading is a
+    /// fraction of full scale), i.e. 1 / (intensity × exposure).
+    pub plane_gain: Vec<Vec<f32>>,
+    #[serde(default)]
+    pub exposure_given: bool,
+    #[serde(default)]
+    pub exposures_s: Vec<f64>,
+    #[serde(default)]
+    pub intensity_given: bool,
+    #[serde(default)]
+    pub sensor: Option<crate::rig::DeclaredSensor>,
+}
+
+impl AcquisitionRecord {
+    /// The record of `header`, if it has one that fits its planes and
+    /// channels (a record that does not fit is ignored, as if absent).
+    pub fn of(header: &AbtfHeader) -> Option<Self> {
+        let v = header.metadata.extra.get(ACQUISITION_KEY)?;
+        let r: Self = serde_json::from_value(v.clone()).ok()?;
+        let ch = (header.channels as usize).clamp(1, 3);
+        let fits = r.plane_gain.len() == header.situations.len()
+            && r.plane_gain
+                .iter()
+                .all(|g| g.len() == ch && g.iter().all(|&x| x.is_finite() && x > 0.0));
+        fits.then_some(r)
+    }
+
+    /// The gain of `plane` for channel `k` (channels beyond the record's
+    /// use its last).
+    pub fn gain(&self, plane: usize, k: usize) -> f32 {
+        let g = &self.plane_gain[plane];
+        g[k.min(g.len() - 1)]
+    }
+}
+
+/// The `acquisition` metadata record of a build (see [`ACQUISITION_KEY`]).
+fn acquisition_record(source: &dyn FrameSource, plan: &BuildPlan) -> serde_json::Value {
+    let frames = source.frames();
+    let ch = (source.geometry().channels as usize).clamp(1, 3);
+    let gains: Vec<Vec<f32>> = plan.gains.iter().map(|g| g[..ch].to_vec()).collect();
+    serde_json::json!({
+        "plane_gain": gains,
+        "exposure_given": frames.iter().any(|f| f.exposure_s.is_some()),
+        "exposures_s": distinct_exposures(frames),
+        "intensity_given": frames.iter().any(|f| f.intensity.is_some()),
+        "sensor": source.sensor(),
+    })
+}
+
+/// The distinct exposure times of the frames (ascending; empty when none
+/// is given).
+fn distinct_exposures(frames: &[crate::rig::FrameInfo]) -> Vec<f64> {
+    let mut e: Vec<f64> = frames.iter().filter_map(|f| f.exposure_s).collect();
+    e.sort_by(f64::total_cmp);
+    e.dedup_by(|a, b| (*a - *b).abs() <= 1e-12 * b.abs());
+    e
+}
+
 /// Frames lit from the same situation cannot be told apart in an ABTF.
 fn check_duplicates(
     frames: &[crate::rig::FrameInfo],
@@ -494,6 +585,7 @@ pub fn build_abtf(
             "plane_order": if plan.table.grid().is_some() { "grid" } else { "frames" },
         }),
     );
+    extra.insert(ACQUISITION_KEY.into(), acquisition_record(source, &plan));
     for (k, v) in &opts.extra_metadata {
         extra.insert(k.clone(), v.clone());
     }

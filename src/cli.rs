@@ -284,11 +284,15 @@ fn run(cli: Cli) -> Result<Outcome> {
             replace,
             profile,
         } => {
-            let profile = match profile {
-                Some(p) => load_profile(&p)?,
-                None => profile_of(&parts[0])?,
+            let (profile, source) = match profile {
+                Some(p) => (load_profile(&p)?, format!("--profile {p}")),
+                None => profile_of_part(&parts[0])?,
             };
             let mut opts = GoldenOptions::from_profile(&profile);
+            opts.settings = Some(abtf_inspect::golden::GoldenSettings {
+                profile_toml: profile.to_toml_string(),
+                source,
+            });
             opts.replace = replace;
             let r = if extend {
                 extend_golden(&out, &parts, &opts)?
@@ -318,7 +322,7 @@ fn run(cli: Cli) -> Result<Outcome> {
         } => {
             let mut profile = match profile {
                 Some(p) => load_profile(&p)?,
-                None => profile_of(&sample)?,
+                None => profile_of_golden(&golden, &sample)?,
             };
             if let Some(spec) = situations {
                 profile.inspection.situations = SituationSelection::parse(&spec)
@@ -377,15 +381,63 @@ fn run(cli: Cli) -> Result<Outcome> {
     }
 }
 
-/// The profile an ABTF was made with, by the name in its metadata.
-fn profile_of(abtf: &Path) -> Result<Profile> {
+/// The profile a golden model is built with when no `--profile` is given,
+/// and where it came from: the profile recorded in the part's ABTF; for an
+/// ABTF built without one, the capture defaults (geometry and declared
+/// sensor from the ABTF); for an ABTF from before profiles were recorded,
+/// the shipped profile of its name.
+fn profile_of_part(abtf: &Path) -> Result<(Profile, String)> {
     let reader = AbtfReader::open(abtf)?;
-    let name = &reader.header().metadata.profile;
-    if name.is_empty() {
-        bail!("{} names no profile; pass --profile", abtf.display());
+    let h = reader.header();
+    if let Some(text) = h
+        .metadata
+        .extra
+        .get(abtf_inspect::build::PROFILE_TOML_KEY)
+        .and_then(|v| v.as_str())
+    {
+        let profile = Profile::from_toml_str(text, abtf)
+            .with_context(|| format!("the profile recorded in {}", abtf.display()))?;
+        return Ok((profile, format!("recorded in {}", abtf.display())));
     }
-    Profile::resolve(name)
-        .with_context(|| format!("profile {name:?} of {} (pass --profile)", abtf.display()))
+    let name = &h.metadata.profile;
+    if !name.is_empty() {
+        if let Some(p) = Profile::builtin(name) {
+            return Ok((
+                p,
+                format!(
+                    "shipped profile {name:?} named by {} (it records no profile text)",
+                    abtf.display()
+                ),
+            ));
+        }
+        bail!(
+            "{} was made with profile {name:?} but does not record it, and no shipped profile has that name; pass --profile",
+            abtf.display()
+        );
+    }
+    let sensor = abtf_inspect::build::AcquisitionRecord::of(h).and_then(|r| r.sensor);
+    let profile = Profile::for_capture(h.width, h.height, h.channels, h.mm_per_px, sensor.as_ref())
+        .with_context(|| format!("capture defaults for {}", abtf.display()))?;
+    Ok((
+        profile,
+        format!(
+            "defaults: {} was built without a profile (geometry, situations and sensor from the capture)",
+            abtf.display()
+        ),
+    ))
+}
+
+/// The profile `compare` inspects with when no `--profile` is given: the
+/// one the golden model records; for a model from before it recorded one,
+/// the sample's, as `golden` would choose it.
+fn profile_of_golden(golden: &Path, sample: &Path) -> Result<Profile> {
+    let model = abtf_inspect::golden::GoldenModel::open(golden)?;
+    if let Some(s) = &model.info().settings {
+        let path = golden.join(abtf_inspect::golden::INFO_FILE);
+        return Profile::from_toml_str(&s.profile_toml, &path)
+            .with_context(|| format!("the settings recorded in {}", path.display()));
+    }
+    Ok(profile_of_part(sample)?.0)
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {
@@ -394,12 +446,7 @@ fn load_profile(arg: &str) -> Result<Profile> {
 
 fn build_options(profile: Option<&Profile>) -> BuildOptions {
     match profile {
-        Some(p) => BuildOptions {
-            sample_type: p.acquisition.sample_type,
-            resample: p.acquisition.resample,
-            profile_name: p.name.clone(),
-            extra_metadata: Default::default(),
-        },
+        Some(p) => BuildOptions::from_profile(p),
         None => BuildOptions {
             sample_type: SampleType::F16,
             resample: Resample::Bilinear,

@@ -74,6 +74,7 @@ mod defaults {
     pub const NOISE: bool = true;
     pub const IRRADIANCE: f64 = 0.5;
     pub const THRESHOLD_HIGH: f64 = 6.0;
+    pub const FALSE_REJECT_RATE: f64 = 0.01;
     pub const THRESHOLD_LOW: f64 = 3.0;
     pub const MIN_DEFECT_AREA_MM2: f64 = 0.02;
     pub const MAX_DEFECT_COUNT: i64 = 0;
@@ -378,6 +379,12 @@ pub struct InspectionSettings {
     /// quarter of the selected situations everywhere, then the rest only in
     /// tiles where the first pass saw something.
     pub coarse_to_fine: bool,
+    /// Per-part false-reject rate the golden model's calibrated thresholds
+    /// aim at (`inspection.false_reject_rate`, (0, 0.5]).
+    pub false_reject_rate: f64,
+    /// Whether `threshold_high` / `threshold_low` were written in the
+    /// profile: explicit thresholds win over calibrated ones.
+    pub explicit_thresholds: bool,
 }
 
 /// Which lighting situations a comparison scores.
@@ -708,6 +715,8 @@ struct RawInspection {
     situations: Option<RawSituations>,
     #[serde(skip_serializing_if = "Option::is_none")]
     coarse_to_fine: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    false_reject_rate: Option<f64>,
     // A table: last, TOML writes plain values before sub-tables.
     #[serde(skip_serializing_if = "Option::is_none")]
     max_count_per_class: Option<RawClassLimits>,
@@ -1187,9 +1196,21 @@ impl Check<'_> {
                 }
             }
         };
+        let false_reject_rate = raw
+            .false_reject_rate
+            .unwrap_or(defaults::FALSE_REJECT_RATE);
+        if !(false_reject_rate > 0.0 && false_reject_rate <= 0.5) {
+            return Err(self.invalid(
+                "inspection.false_reject_rate",
+                false_reject_rate,
+                "must be a per-part rate in (0, 0.5]",
+            ));
+        }
         Ok(InspectionSettings {
             situations,
             coarse_to_fine: raw.coarse_to_fine.unwrap_or(false),
+            false_reject_rate,
+            explicit_thresholds: raw.threshold_high.is_some() || raw.threshold_low.is_some(),
             threshold_high,
             threshold_low,
             min_defect_area_mm2: self.non_negative(
@@ -1296,6 +1317,39 @@ impl Profile {
         })
     }
 
+    /// The profile a part built from a capture folder without `--profile`
+    /// is inspected with: the shipped defaults for everything but the rig,
+    /// which describes the ABTF (`width` × `height` pixels of `mm_per_px`,
+    /// `channels`; its LED and turntable lists are placeholders, the
+    /// situations are the ABTF's own), and the sensor keys the capture
+    /// declared (`bit_depth`, `full_well_e`, `read_noise_e`), which only a
+    /// one-part golden model falls back on.
+    pub fn for_capture(
+        width: u32,
+        height: u32,
+        channels: u32,
+        mm_per_px: f64,
+        sensor: Option<&crate::rig::DeclaredSensor>,
+    ) -> Result<Profile, ProfileError> {
+        let mut acq = String::new();
+        if let Some(s) = sensor {
+            if let Some(b) = s.bit_depth {
+                acq += &format!("bit_depth = {}\n", b.clamp(8, 16));
+            }
+            if let Some(f) = s.full_well_e {
+                acq += &format!("full_well_e = {f:?}\n");
+            }
+            if let Some(r) = s.read_noise_e {
+                acq += &format!("read_noise_e = {r:?}\n");
+            }
+        }
+        let text = format!(
+            "[profile]\nname = \"capture\"\ndescription = \"inspection defaults; geometry, situations and sensor from the capture\"\n\n[rig]\nkind = \"folder\"\narc_radius_mm = 200.0\ncamera_px = [{width}, {height}]\nmm_per_px = {mm_per_px:?}\nroi_px = [0, 0, {width}, {height}]\nled_theta_deg = [45.0]\nrotary_deg = [0.0]\n\n[acquisition]\nchannels = {}\n{acq}",
+            if channels >= 3 { 3 } else { 1 }
+        );
+        Self::from_toml_str(&text, Path::new("<capture defaults>"))
+    }
+
     /// A shipped profile (`default`, `quick`, `line-512`), embedded in the
     /// binary so the tool works from any directory.
     pub fn builtin(name: &str) -> Option<Profile> {
@@ -1384,8 +1438,11 @@ impl Profile {
                 irradiance: Some(s.irradiance),
             },
             inspection: RawInspection {
-                threshold_high: Some(i.threshold_high),
-                threshold_low: Some(i.threshold_low),
+                // Only thresholds that were written: a default threshold
+                // must stay one that calibration may replace.
+                threshold_high: i.explicit_thresholds.then_some(i.threshold_high),
+                threshold_low: i.explicit_thresholds.then_some(i.threshold_low),
+                false_reject_rate: Some(i.false_reject_rate),
                 min_defect_area_mm2: Some(i.min_defect_area_mm2),
                 max_defect_count: Some(i64::from(i.max_defect_count)),
                 max_defect_area_mm2: Some(i.max_defect_area_mm2),

@@ -47,7 +47,11 @@ use super::welford;
 use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::image_buf::ImageF32;
-use crate::inspect::deviation::SpreadModel;
+use super::calibration;
+use super::noise_fit::{self, NoiseFit, NoiseSamples};
+use crate::build::AcquisitionRecord;
+use crate::inspect::deviation::{PixelAccum, ScoreLimits, SpreadModel};
+use crate::profile::{InspectionSettings, Profile};
 use crate::inspect::planes::{
     AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
 };
@@ -380,14 +384,7 @@ fn display_path(p: &Path) -> String {
 
 /// Per-worker buffers of the accumulation, one situation at a time.
 struct Work {
-    /// The plane of one part, in the part's frame (blended over φ for a
-    /// part with azimuth compensation).
-    img: ImageF32,
-    /// Decoded planes while blending.
-    scratch: Vec<Vec<f32>>,
-    /// The same plane warped into the golden frame, and where it is valid.
-    warped: ImageF32,
-    valid: Vec<bool>,
+    bufs: PlaneBufs,
     mean: Vec<f64>,
     m2: Vec<f64>,
     n: Vec<u32>,
@@ -395,10 +392,17 @@ struct Work {
     out_lo: Vec<f32>,
     out_m2: Vec<f32>,
     out_spread: Vec<f32>,
+    /// The misregistration variance of the plane.
+    extra: Vec<f32>,
     /// The spread model's summed-area table.
     table: Vec<f64>,
     /// Scratch of the plane's sensitivity.
     ratios: Vec<f32>,
+    /// Leave-one-out statistics, spread and scores of one part.
+    loo_mean: Vec<f32>,
+    loo_m2: Vec<f32>,
+    loo_spread: Vec<f32>,
+    loo_z: Vec<(u32, f32)>,
 }
 
 impl Work {
@@ -406,19 +410,21 @@ impl Work {
         let pixels = frame.width as usize * frame.height as usize;
         let spp = pixels * frame.channels as usize;
         Self {
-            img: ImageF32::new(frame.width, frame.height, frame.channels),
-            scratch: Vec::new(),
-            warped: ImageF32::new(frame.width, frame.height, frame.channels),
-            valid: vec![false; pixels],
+            bufs: PlaneBufs::new(frame),
             mean: vec![0.0; spp],
             m2: vec![0.0; spp],
             n: vec![0; pixels],
             out_mean: vec![0.0; spp],
             out_lo: vec![0.0; spp],
             out_spread: vec![0.0; spp],
+            extra: Vec::new(),
             table: Vec::new(),
             ratios: Vec::new(),
             out_m2: vec![0.0; spp],
+            loo_mean: Vec::new(),
+            loo_m2: Vec::new(),
+            loo_spread: Vec::new(),
+            loo_z: Vec::new(),
         }
     }
 }
@@ -487,6 +493,507 @@ struct Placement {
 impl Placement {
     fn transform(&self) -> PartTransform {
         self.rigid.map(PartTransform::from).unwrap_or_default()
+    }
+}
+
+/// Values at or below zero in more than this fraction of the parts' values
+/// are reported as clipped blacks.
+const CLIPPED_BLACK_WARN: f64 = 0.005;
+/// A part whose median per-situation gain against the reference lies
+/// beyond this factor (or its inverse) is named in a warning.
+const BRIGHTNESS_WARN: f64 = 1.15;
+/// The θ rings' shot-noise estimates may differ by this factor before the
+/// exposures are said to contradict the data.
+const RING_RATIO_WARN: f64 = 1.6;
+/// Standard deviation of the residual misregistration, golden pixels: the
+/// spread gets σ²·|∇μ|² so that edges and fine texture, where a tenth of a
+/// pixel changes the value, do not fire (`docs/golden-format.md`).
+pub const MISREGISTRATION_PX: f64 = 0.15;
+
+/// The inspection defaults of a model built without settings.
+fn default_inspection() -> InspectionSettings {
+    Profile::from_toml_str(
+        "[rig]\narc_radius_mm = 200.0\ncamera_px = [8, 8]\nmm_per_px = 1.0\nled_theta_deg = [45.0]\nrotary_deg = [0.0]\n",
+        Path::new("defaults.toml"),
+    )
+    .map(|p| p.inspection)
+    .unwrap_or_else(|e| unreachable!("the built-in defaults parse: {e}"))
+}
+
+fn clipped_black_warning(frac: f64) -> String {
+    format!(
+        "clipped blacks: {:.1} % of the golden parts' values are at or below zero (the black level clips dark pixels, or it is set too high); their noise cannot be measured, so dark situations are judged against the fitted floor only; declare black_level in capture.toml or raise the camera's offset",
+        100.0 * frac
+    )
+}
+
+/// Per plane its θ ring index (grid tables), and the number of rings;
+/// scattered tables are one ring.
+fn ring_index(table: &SituationTable) -> (Vec<usize>, usize) {
+    match table.grid() {
+        Some(g) => {
+            let rings = g.thetas_deg.len();
+            let ring = table
+                .situations()
+                .iter()
+                .map(|s| {
+                    g.thetas_deg
+                        .iter()
+                        .enumerate()
+                        .min_by(|a, b| {
+                            (a.1 - s.theta_deg)
+                                .abs()
+                                .total_cmp(&(b.1 - s.theta_deg).abs())
+                        })
+                        .map_or(0, |(k, _)| k)
+                })
+                .collect();
+            (ring, rings)
+        }
+        None => (vec![0; table.len()], 1),
+    }
+}
+
+/// Warnings about a fit: clipped blacks, values above full scale, θ rings
+/// whose noise says their exposure differs from what the capture declared.
+fn check_noise_fit(fit: &mut NoiseFit, record: Option<&AcquisitionRecord>) {
+    if fit.black_clipped_fraction > CLIPPED_BLACK_WARN {
+        fit.warnings
+            .push(clipped_black_warning(fit.black_clipped_fraction));
+    }
+    if fit.max_reading > 1.05 {
+        fit.warnings.push(format!(
+            "readings up to {:.2} × full scale: the exposure_s or intensity columns do not map the images' full scale to 1 (or the images are float); saturation is judged at full scale",
+            fit.max_reading
+        ));
+    }
+    let ratios: Vec<f64> = fit.ring_ratio.iter().copied().filter(|&r| r > 0.0).collect();
+    if ratios.len() >= 2 {
+        let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = ratios.iter().copied().fold(0.0, f64::max);
+        if hi > RING_RATIO_WARN * lo {
+            let given = record.is_some_and(|r| r.exposure_given);
+            fit.warnings.push(if given {
+                format!(
+                    "the noise of the θ rings differs by × {:.2} after the declared exposures: exposure_s in capture.csv does not match the images (the shot noise scales with the real exposure)",
+                    hi / lo
+                )
+            } else {
+                format!(
+                    "mixed exposures without exposure_s: the noise of the θ rings differs by × {:.2}, as it does when their exposures differ; give exposure_s per image in capture.csv",
+                    hi / lo
+                )
+            });
+        }
+    }
+    for c in &fit.channels {
+        if c.residual > 0.5 {
+            fit.warnings.push(format!(
+                "the noise fit is poor (relative residual {:.2} over {} bins): the parts' variance is not Poisson–Gaussian in the reading (non-linear images, or a transfer other than the one declared?)",
+                c.residual, c.bins
+            ));
+            break;
+        }
+    }
+}
+
+/// Count the values at or below zero and the largest reading of one part
+/// plane (golden frame) into `samples`.
+fn count_values(
+    values: &[f32],
+    valid: Option<&[bool]>,
+    ch: usize,
+    gain: impl Fn(usize) -> f64,
+    samples: &mut NoiseSamples,
+) {
+    let inv: Vec<f64> = (0..ch).map(|c| 1.0 / gain(c)).collect();
+    for (p, px) in values.chunks_exact(ch).enumerate() {
+        if valid.is_some_and(|v| !v[p]) {
+            continue;
+        }
+        for (c, &x) in px.iter().enumerate() {
+            if !x.is_finite() {
+                continue;
+            }
+            samples.values += 1;
+            if x <= 0.0 {
+                samples.nonpositive += 1;
+            }
+            samples.max_reading = samples.max_reading.max(f64::from(x) * inv[c]);
+        }
+    }
+}
+
+/// σ²_reg·|∇μ|² per sample of `mean` (interleaved, `ch` channels, rows of
+/// `width` pixels), central differences inside, one-sided at the border.
+pub fn misregistration_variance(mean: &[f32], width: usize, ch: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(mean.len(), 0.0);
+    let w = width.max(1);
+    let h = mean.len() / (w * ch).max(1);
+    let s2 = (MISREGISTRATION_PX * MISREGISTRATION_PX) as f32;
+    let at = |x: usize, y: usize, c: usize| mean[(y * w + x) * ch + c];
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..ch {
+                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+                let gx = if x1 > x0 {
+                    (at(x1, y, c) - at(x0, y, c)) / (x1 - x0) as f32
+                } else {
+                    0.0
+                };
+                let gy = if y1 > y0 {
+                    (at(x, y1, c) - at(x, y0, c)) / (y1 - y0) as f32
+                } else {
+                    0.0
+                };
+                let v = s2 * (gx * gx + gy * gy);
+                out[(y * w + x) * ch + c] = if v.is_finite() { v } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// Buffers of one part plane on its way into the golden frame.
+struct PlaneBufs {
+    /// The plane in the part's frame (blended over φ for a part with
+    /// azimuth compensation).
+    img: ImageF32,
+    /// Decoded planes while blending.
+    scratch: Vec<Vec<f32>>,
+    /// The same plane warped into the golden frame, and where it is valid.
+    warped: ImageF32,
+    valid: Vec<bool>,
+    /// Every pixel valid (a reference part without non-finite values).
+    all_true: Vec<bool>,
+    /// What part planes are gain-normalized to: the reference part's plane
+    /// (a new model) or the model's mean (an extension).
+    reference: Vec<f32>,
+    gain_scratch: Vec<f32>,
+    /// The gain the last part plane was normalized by (1: not normalized).
+    last_gain: f64,
+}
+
+impl PlaneBufs {
+    fn new(frame: &AbtfHeader) -> Self {
+        let pixels = frame.width as usize * frame.height as usize;
+        let spp = pixels * frame.channels as usize;
+        Self {
+            img: ImageF32::new(frame.width, frame.height, frame.channels),
+            scratch: Vec::new(),
+            warped: ImageF32::new(frame.width, frame.height, frame.channels),
+            valid: vec![false; pixels],
+            all_true: vec![true; pixels],
+            reference: vec![0.0; spp],
+            gain_scratch: Vec::new(),
+            last_gain: 1.0,
+        }
+    }
+}
+
+/// The parts of a build and how each reaches the golden frame.
+struct PartSource<'a> {
+    inputs: &'a [PartInput],
+    placements: &'a [Placement],
+    masks: &'a [Option<Vec<bool>>],
+    resample: crate::profile::Resample,
+    prior: Option<&'a GoldenModel>,
+    /// Per plane and channel, stored value per unit reading (the model's
+    /// `plane_gain`); `None`: 1 / `exposure_s` everywhere.
+    plane_gain: Option<Vec<Vec<f32>>>,
+    exposure_s: f64,
+    width: usize,
+    channels: usize,
+}
+
+impl PartSource<'_> {
+    /// Stored value per unit reading of plane `i`, channel `k`.
+    fn gain(&self, i: usize, k: usize) -> f64 {
+        self.plane_gain
+            .as_ref()
+            .and_then(|g| g.get(i))
+            .and_then(|g| g.get(k.min(g.len().saturating_sub(1))))
+            .map_or(1.0 / self.exposure_s, |&x| f64::from(x))
+    }
+
+    /// Decode part `k`'s plane `i` (blended over φ where compensated).
+    fn decode(&self, k: usize, i: usize, b: &mut PlaneBufs) -> Result<(), GoldenError> {
+        let part = &self.inputs[k];
+        // Decoded with stored NaN/∞ as NaN (not as the reader's 0 or
+        // ±f32::MAX), so that they can never pass for readings.
+        let decode = |j: usize, buf: &mut [f32]| {
+            PlaneView::open(&part.reader, j).map(|view| {
+                view.decode_into(buf);
+            })
+        };
+        match &self.placements[k].blend {
+            None => decode(i, &mut b.img.data)?,
+            Some(bl) => blend_decoded(bl.recipe(i), &mut b.img.data, &mut b.scratch, decode)?,
+        }
+        Ok(())
+    }
+
+    /// Fill `b.reference` with what plane `i` of every part is
+    /// gain-normalized to.
+    fn reference_plane(&self, i: usize, b: &mut PlaneBufs) -> Result<(), GoldenError> {
+        match self.prior {
+            Some(g) => g.mean_reader().read_plane_f32(i, &mut b.reference)?,
+            None => {
+                self.decode(0, i, b)?;
+                b.reference.copy_from_slice(&b.img.data);
+            }
+        }
+        Ok(())
+    }
+
+    /// Part `k`'s plane `i` in the golden frame, gain-normalized to
+    /// `reference_plane` (the median ratio over well-exposed pixels, as
+    /// `compare` normalizes a sample: LED drift between scans is not part
+    /// variation), and where it is valid (`None`: everywhere).
+    fn part_plane<'b>(
+        &'b self,
+        k: usize,
+        i: usize,
+        b: &'b mut PlaneBufs,
+    ) -> Result<(&'b [f32], Option<&'b [bool]>), GoldenError> {
+        self.decode(k, i, b)?;
+        let placement = &self.placements[k];
+        let mask = self.masks[k].as_deref();
+        let is_reference = placement.rigid.is_none();
+        b.last_gain = 1.0;
+        let (values, valid): (&mut [f32], Option<&[bool]>) = match &placement.rigid {
+            None => (&mut b.img.data, mask),
+            Some(rigid) => {
+                warp_rigid_into(&b.img, rigid, self.resample, &mut b.warped, &mut b.valid).map_err(
+                    |source| GoldenError::Warp {
+                        path: self.inputs[k].path.clone(),
+                        source,
+                    },
+                )?;
+                if let Some(m) = mask {
+                    // The part's mask over all situations, not this
+                    // plane's own (which may admit more pixels).
+                    b.valid.copy_from_slice(m);
+                }
+                (&mut b.warped.data, Some(&b.valid))
+            }
+        };
+        if !(is_reference && self.prior.is_none()) {
+            let ch = self.channels;
+            let sat = (0..ch)
+                .map(|c| 0.95 * self.gain(i, c))
+                .fold(f64::INFINITY, f64::min) as f32;
+            let g = crate::inspect::normalize::estimate_gain_frame(
+                values,
+                &b.reference,
+                valid.unwrap_or(&b.all_true),
+                self.width,
+                ch,
+                0.0,
+                sat,
+                &mut b.gain_scratch,
+            );
+            let ok = g.samples >= crate::inspect::normalize::MIN_GAIN_SAMPLES
+                && (0.5..=2.0).contains(&g.gain);
+            if ok && g.gain != 1.0 {
+                b.last_gain = g.gain;
+                let inv = (1.0 / g.gain) as f32;
+                for v in values.iter_mut() {
+                    *v *= inv;
+                }
+            }
+        }
+        Ok((values, valid))
+    }
+}
+
+/// The leave-one-out scoring of the batch parts: per part the model of the
+/// others (count, spread pools) and its anomaly aggregates.
+struct LooSet {
+    parts: Vec<usize>,
+    models: Vec<SpreadModel>,
+    accums: Vec<std::sync::Mutex<PixelAccum>>,
+    count: Vec<u32>,
+    rank: usize,
+}
+
+impl LooSet {
+    fn new(
+        parts: &[usize],
+        source: &PartSource<'_>,
+        total_count: &[u32],
+        frame: &AbtfHeader,
+        info: &GoldenInfo,
+        rank: u32,
+    ) -> Result<Self, GoldenError> {
+        let pixels = total_count.len();
+        let mut models = Vec::with_capacity(parts.len());
+        let mut ones = ImageF32 {
+            width: frame.width,
+            height: frame.height,
+            channels: 1,
+            data: vec![1.0; pixels],
+        };
+        let mut warped = ImageF32::new(0, 0, 0);
+        let mut valid = Vec::new();
+        for &k in parts {
+            // The part's coverage, as in the count plane.
+            let cover: Vec<bool> = match (&source.placements[k].rigid, &source.masks[k]) {
+                (_, Some(m)) => m.clone(),
+                (None, None) => vec![true; pixels],
+                (Some(rigid), None) => {
+                    ones.data.fill(1.0);
+                    warp_rigid_into(&ones, rigid, source.resample, &mut warped, &mut valid)
+                        .map_err(|e| GoldenError::Warp {
+                            path: source.inputs[k].path.clone(),
+                            source: e,
+                        })?;
+                    valid.clone()
+                }
+            };
+            let count: Vec<u32> = total_count
+                .iter()
+                .zip(&cover)
+                .map(|(&n, &c)| n - u32::from(c && n > 0))
+                .collect();
+            models.push(SpreadModel::new(
+                &count,
+                frame.width,
+                frame.height,
+                frame.channels as usize,
+                info.noise_model,
+            ));
+        }
+        let rank = rank.max(1) as usize;
+        Ok(Self {
+            parts: parts.to_vec(),
+            models,
+            accums: parts
+                .iter()
+                .map(|_| std::sync::Mutex::new(PixelAccum::new(pixels, rank)))
+                .collect(),
+            count: total_count.to_vec(),
+            rank,
+        })
+    }
+
+    fn is_empty(&self) -> bool {
+        self.parts.is_empty()
+    }
+
+    /// Score plane `i` of every part against the model without it; the
+    /// full model's mean (hi, lo) and M2 are in `w.out_*`.
+    fn score_plane(
+        &self,
+        i: usize,
+        source: &PartSource<'_>,
+        w: &mut Work,
+        floors: &[[f64; 3]],
+        lim: &ScoreLimits,
+    ) -> Result<(), GoldenError> {
+        let ch = source.channels;
+        let width = source.width;
+        for (slot, &k) in self.parts.iter().enumerate() {
+            let (x, valid) = source.part_plane(k, i, &mut w.bufs)?;
+            let x = x.to_vec();
+            let valid: Vec<bool> = match valid {
+                Some(v) => v.to_vec(),
+                None => vec![true; self.count.len()],
+            };
+            // The inverse Welford step: the statistics without part k.
+            w.loo_mean.resize(x.len(), 0.0);
+            w.loo_m2.resize(x.len(), 0.0);
+            for (p, &n) in self.count.iter().enumerate() {
+                for c in 0..ch {
+                    let s = p * ch + c;
+                    let mean = f64::from(w.out_mean[s]) + f64::from(w.out_lo[s]);
+                    let m2 = f64::from(w.out_m2[s]);
+                    if !valid[p] || n < 2 || !x[s].is_finite() {
+                        w.loo_mean[s] = f32::NAN;
+                        w.loo_m2[s] = 0.0;
+                        continue;
+                    }
+                    let xv = f64::from(x[s]);
+                    let nf = f64::from(n);
+                    let m_less = (nf * mean - xv) / (nf - 1.0);
+                    let m2_less = (m2 - (xv - mean) * (xv - m_less)).max(0.0);
+                    w.loo_mean[s] = m_less as f32;
+                    w.loo_m2[s] = m2_less as f32;
+                }
+            }
+            misregistration_variance(&w.loo_mean, width, ch, &mut w.extra);
+            w.loo_spread.resize(x.len(), 0.0);
+            // NaN means in the pools count as zero M2 (they hold none).
+            self.models[slot].spread_plane_with(
+                &w.loo_mean,
+                &w.loo_m2,
+                &mut w.loo_spread,
+                &mut w.table,
+                floors,
+                &w.extra,
+            );
+            let mean_for_gain: Vec<f32> = w
+                .loo_mean
+                .iter()
+                .map(|&m| if m.is_finite() { m } else { 0.0 })
+                .collect();
+            let g = crate::inspect::normalize::estimate_gain_frame(
+                &x,
+                &mean_for_gain,
+                &valid,
+                width,
+                ch,
+                lim.dark,
+                lim.saturated,
+                &mut w.bufs.gain_scratch,
+            );
+            if !(g.gain >= 0.5 && g.gain <= 2.0) {
+                continue;
+            }
+            let inv_gain = (1.0 / g.gain) as f32;
+            w.loo_z.clear();
+            for p in 0..self.count.len() {
+                let r = p * ch..(p + 1) * ch;
+                let m = &w.loo_mean[r.clone()];
+                if !valid[p] || m.iter().any(|v| !v.is_finite()) {
+                    continue;
+                }
+                if let Ok(z) = crate::inspect::deviation::pixel_z(
+                    &x[r.clone()],
+                    m,
+                    &w.loo_spread[r],
+                    inv_gain,
+                    lim,
+                ) {
+                    w.loo_z.push((p as u32, z));
+                }
+            }
+            if let Ok(mut acc) = self.accums[slot].lock() {
+                for &(p, z) in &w.loo_z {
+                    acc.push(p as usize, z, i as u32, f32::INFINITY);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Per part its anomaly map (the `rank`-th largest |z|; NaN where no
+    /// situation was scored).
+    fn into_maps(self) -> Vec<Vec<f32>> {
+        let _ = self.rank;
+        self.accums
+            .into_iter()
+            .map(|m| {
+                let acc = m.into_inner().unwrap_or_else(|e| e.into_inner());
+                let counts = acc.scored_counts().to_vec();
+                acc.scores()
+                    .into_iter()
+                    .zip(counts)
+                    .map(|(s, n)| if n == 0 { f32::NAN } else { s })
+                    .collect()
+            })
+            .collect()
     }
 }
 
@@ -713,6 +1220,8 @@ pub(crate) fn run(
         .iter()
         .map(|p| storage_step_of(p.reader.header()))
         .fold(0.0, f64::max);
+    let mut warnings: Vec<String> = Vec::new();
+    let record = AcquisitionRecord::of(inputs[0].reader.header());
     let mut info = match prior {
         Some(g) => {
             let mut info = g.info().clone();
@@ -737,6 +1246,11 @@ pub(crate) fn run(
             parts: new_parts.clone(),
             registration_image: kind,
             sensitivity: None,
+            plane_gain: record.as_ref().map(|r| r.plane_gain.clone()),
+            noise_fit: None,
+            settings: opts.settings.clone(),
+            thresholds: None,
+            warnings: Vec::new(),
         },
     };
     if u32::try_from(info.part_count).is_err() {
@@ -745,6 +1259,24 @@ pub(crate) fn run(
             info.part_count
         )));
     }
+    if record.is_none() && prior.is_none() {
+        warnings.push(format!(
+            "{}: no acquisition record (built before it existed, or by another tool): saturation and dark limits assume the profile's exposure_s {} s",
+            inputs[0].path.display(),
+            info.noise_model.exposure_s
+        ));
+    }
+    // The inspection settings the model is calibrated for: an extension's
+    // own (from its settings), else the options', else the defaults.
+    let inspection: InspectionSettings = match prior.and_then(|g| g.info().settings.as_ref()) {
+        Some(s) => Profile::from_toml_str(&s.profile_toml, Path::new("golden.json settings"))
+            .map(|p| p.inspection)
+            .map_err(|e| GoldenError::InvalidModel {
+                path: target.to_path_buf(),
+                message: format!("settings.profile_toml: {e}"),
+            })?,
+        None => opts.inspection.clone().unwrap_or_else(default_inspection),
+    };
 
     // Write everything into a temporary folder beside the target.
     let mut tmp = TempDir::beside(target)?;
@@ -769,21 +1301,37 @@ pub(crate) fn run(
     let lo_w = AbtfWriter::create(&tmp.path.join(MEAN_LO_FILE), plane_header("mean_lo"))?;
     let m2_w = AbtfWriter::create(&tmp.path.join(M2_FILE), plane_header("m2"))?;
     let spread_w = AbtfWriter::create(&tmp.path.join(SPREAD_FILE), plane_header("spread"))?;
-    // The spread inspection divides by, from the final statistics.
-    let spread_model = SpreadModel::new(
-        &total_count,
-        frame.width,
-        frame.height,
-        frame.channels as usize,
-        info.noise_model,
-    );
 
     let situations = frame.situations.len();
-    let planes_done = AtomicUsize::new(0);
-    // Per plane, the sensitivity `auto:N` selects by (f64 bits).
-    let sensitivity: Vec<std::sync::atomic::AtomicU64> = (0..situations)
-        .map(|_| std::sync::atomic::AtomicU64::new(0))
+    let ch = frame.channels as usize;
+    let n_full = total_count.iter().copied().max().unwrap_or(0);
+    // The θ ring of each plane (for the exposure check).
+    let (ring_of, rings) = ring_index(&frame.situations);
+    // Noise samples: at most MAX_SAMPLES over all planes, evenly strided.
+    let full_px = total_count.iter().filter(|&&c| c == n_full).count();
+    let stride = (full_px * ch * situations).div_ceil(noise_fit::MAX_SAMPLES).max(1);
+    let noise_parts: Vec<std::sync::Mutex<Option<NoiseSamples>>> =
+        (0..situations).map(|_| std::sync::Mutex::new(None)).collect();
+    let source = PartSource {
+        inputs: &inputs,
+        placements: &placements,
+        masks: &masks,
+        resample,
+        prior,
+        plane_gain: info.plane_gain.clone(),
+        exposure_s: info.noise_model.exposure_s,
+        width: width as usize,
+        channels: ch,
+    };
+
+    // Per part and situation, the gain it was normalized by.
+    let part_gains: Vec<std::sync::Mutex<Vec<f64>>> = inputs
+        .iter()
+        .map(|_| std::sync::Mutex::new(vec![1.0; situations]))
         .collect();
+
+    // Pass 1: mean and M2 of every plane, and the noise samples.
+    let planes_done = AtomicUsize::new(0);
     progress(&GoldenProgress::Planes {
         done: 0,
         total: situations,
@@ -798,51 +1346,14 @@ pub(crate) fn run(
             w.mean.fill(0.0);
             w.m2.fill(0.0);
             w.n.fill(0);
-            let ch = frame.channels as usize;
-            for ((part, placement), mask) in inputs.iter().zip(&placements).zip(&masks) {
-                // Decoded with stored NaN/∞ as NaN (not as the reader's 0 or
-                // ±f32::MAX), so that they can never pass for readings.
-                let decode = |j: usize, buf: &mut [f32]| {
-                    PlaneView::open(&part.reader, j).map(|view| {
-                        view.decode_into(buf);
-                    })
-                };
-                match &placement.blend {
-                    None => decode(i, &mut w.img.data)?,
-                    // The part's planes blended at φ − ψ, decoded per part
-                    // and situation (no cache: it would hold planes per
-                    // part and worker).
-                    Some(b) => blend_decoded(b.recipe(i), &mut w.img.data, &mut w.scratch, decode)?,
-                }
-                match &placement.rigid {
-                    None => fold_plane(
-                        &w.img.data,
-                        mask.as_deref(),
-                        ch,
-                        &mut w.mean,
-                        &mut w.m2,
-                        &mut w.n,
-                    ),
-                    Some(rigid) => {
-                        warp_rigid_into(&w.img, rigid, resample, &mut w.warped, &mut w.valid)
-                            .map_err(|source| GoldenError::Warp {
-                                path: part.path.clone(),
-                                source,
-                            })?;
-                        if let Some(m) = mask {
-                            // The part's mask over all situations, not this
-                            // plane's own (which may admit more pixels).
-                            w.valid.copy_from_slice(m);
-                        }
-                        fold_plane(
-                            &w.warped.data,
-                            Some(&w.valid),
-                            ch,
-                            &mut w.mean,
-                            &mut w.m2,
-                            &mut w.n,
-                        );
-                    }
+            let mut samples = NoiseSamples::new(ch);
+            source.reference_plane(i, &mut w.bufs)?;
+            for k in 0..inputs.len() {
+                let (values, valid) = source.part_plane(k, i, &mut w.bufs)?;
+                fold_plane(values, valid, ch, &mut w.mean, &mut w.m2, &mut w.n);
+                count_values(values, valid, ch, |k2| source.gain(i, k2), &mut samples);
+                if let Ok(mut g) = part_gains[k].lock() {
+                    g[i] = w.bufs.last_gain;
                 }
             }
             debug_assert_eq!(w.n, batch_count, "validity differs between passes");
@@ -872,18 +1383,30 @@ pub(crate) fn run(
                 w.out_lo[k] = (w.mean[k] - f64::from(hi)) as f32;
                 w.out_m2[k] = w.m2[k] as f32;
             }
+            // (mean, variance) of the pixels every part covers, in reading
+            // units, strided over planes and pixels.
+            if n_full >= 2 {
+                let inv = 1.0 / f64::from(n_full - 1);
+                for (p, &n) in total_count.iter().enumerate() {
+                    if n != n_full {
+                        continue;
+                    }
+                    for c in 0..ch {
+                        let s = p * ch + c;
+                        if (s + i * 7919) % stride != 0 {
+                            continue;
+                        }
+                        let g = source.gain(i, c);
+                        samples.push(c, ring_of[i], w.mean[s] / g, w.m2[s] * inv / (g * g));
+                    }
+                }
+            }
+            if let Ok(mut slot) = noise_parts[i].lock() {
+                *slot = Some(samples);
+            }
             mean_w.write_plane(i, &w.out_mean)?;
             lo_w.write_plane(i, &w.out_lo)?;
             m2_w.write_plane(i, &w.out_m2)?;
-            spread_model.spread_plane(&w.out_mean, &w.out_m2, &mut w.out_spread, &mut w.table);
-            spread_w.write_plane(i, &w.out_spread)?;
-            let q = crate::inspect::select::plane_sensitivity(
-                |k| w.out_mean[k],
-                Some(|k: usize| w.out_spread[k]),
-                w.out_mean.len(),
-                &mut w.ratios,
-            );
-            sensitivity[i].store(q.to_bits(), Ordering::Relaxed);
             let d = planes_done.fetch_add(1, Ordering::Relaxed) + 1;
             progress(&GoldenProgress::Planes {
                 done: d,
@@ -895,7 +1418,142 @@ pub(crate) fn run(
     mean_w.finish()?;
     lo_w.finish()?;
     m2_w.finish()?;
+
+    // A part much brighter or darker than the reference throughout: its
+    // exposure or light changed between scans.
+    for (k, g) in part_gains.iter().enumerate() {
+        let mut logs: Vec<f64> = g
+            .lock()
+            .map(|g| g.iter().map(|x| x.ln()).collect())
+            .unwrap_or_default();
+        if logs.is_empty() {
+            continue;
+        }
+        logs.sort_by(f64::total_cmp);
+        let median = logs[logs.len() / 2];
+        if median.abs() > BRIGHTNESS_WARN.ln() {
+            let given = AcquisitionRecord::of(inputs[k].reader.header()).is_some_and(|r| r.exposure_given);
+            warnings.push(format!(
+                "{}: × {:.2} the brightness of the reference in the median situation (normalized per situation); {}",
+                inputs[k].path.display(),
+                median.exp(),
+                if given {
+                    "its light or exposure differs from what its capture.csv says"
+                } else {
+                    "mixed exposures without exposure_s? give exposure_s per image in capture.csv when exposures change between scans"
+                }
+            ));
+        }
+    }
+
+    // The noise model from the parts.
+    let mut all = NoiseSamples::new(ch);
+    for slot in noise_parts {
+        if let Some(s) = slot.into_inner().ok().flatten() {
+            all.merge(s);
+        }
+    }
+    info.noise_fit = if n_full >= 2 {
+        all.fit(n_full - 1, rings)
+    } else {
+        None
+    };
+    match &mut info.noise_fit {
+        Some(fit) => {
+            check_noise_fit(fit, record.as_ref());
+            warnings.extend(fit.warnings.iter().cloned());
+        }
+        None if n_full < 2 => warnings.push(format!(
+            "one part: the golden set is too small to fit the sensor noise or calibrate thresholds; the floor is the {} noise model (full well {} e-, read noise {} e-, {} bits) and the thresholds are the profile's; add good parts (golden --extend)",
+            if record.as_ref().and_then(|r| r.sensor).is_some() { "declared" } else { "profile's" },
+            info.noise_model.full_well_e,
+            info.noise_model.read_noise_e,
+            info.noise_model.bit_depth
+        )),
+        None => warnings.push(
+            "the sensor noise could not be fitted (too few pixels that every part covers at distinct brightness); the floor is the declared or profile noise model".to_string(),
+        ),
+    }
+    if info.noise_fit.is_none() && info.plane_gain.is_some() {
+        // The declared sensor, in reading units, so that the plane gains
+        // still scale it.
+        info.noise_fit = Some(NoiseFit::declared(&info.noise_model, ch));
+    }
+    if all.values > 0 {
+        let frac = all.nonpositive as f64 / all.values as f64;
+        if frac > CLIPPED_BLACK_WARN && info.noise_fit.is_none() {
+            warnings.push(clipped_black_warning(frac));
+        }
+    }
+
+    // Pass 2: the spread from the final statistics and the fitted floor;
+    // every batch part scored against the model without it.
+    let mean_r = AbtfReader::open(&tmp.path.join(MEAN_FILE))?;
+    let lo_r = AbtfReader::open(&tmp.path.join(MEAN_LO_FILE))?;
+    let m2_r = AbtfReader::open(&tmp.path.join(M2_FILE))?;
+    let spread_model = SpreadModel::new(
+        &total_count,
+        frame.width,
+        frame.height,
+        ch,
+        info.noise_model,
+    );
+    let loo_parts: Vec<usize> = if opts.calibrate && n_full >= 2 {
+        (0..inputs.len().min(calibration::MAX_LOO_PARTS)).collect()
+    } else {
+        Vec::new()
+    };
+    let loo = LooSet::new(&loo_parts, &source, &total_count, &frame, &info, inspection.score_rank)?;
+    let limits: Vec<ScoreLimits> = (0..situations)
+        .map(|i| {
+            info.score_limits(
+                i,
+                ch,
+                inspection.saturation_level,
+                inspection.dark_sigma,
+                info.noise_model.exposure_s,
+            )
+        })
+        .collect();
+    let sensitivity: Vec<std::sync::atomic::AtomicU64> = (0..situations)
+        .map(|_| std::sync::atomic::AtomicU64::new(0))
+        .collect();
+    (0..situations).into_par_iter().try_for_each_init(
+        || Work::new(&frame),
+        |w, i| {
+            if cancelled() {
+                return Err(GoldenError::Cancelled);
+            }
+            mean_r.read_plane_f32(i, &mut w.out_mean)?;
+            lo_r.read_plane_f32(i, &mut w.out_lo)?;
+            m2_r.read_plane_f32(i, &mut w.out_m2)?;
+            let floors: Vec<[f64; 3]> = (0..ch).map(|k| info.floor_coefficients(i, k)).collect();
+            misregistration_variance(&w.out_mean, width as usize, ch, &mut w.extra);
+            spread_model.spread_plane_with(
+                &w.out_mean,
+                &w.out_m2,
+                &mut w.out_spread,
+                &mut w.table,
+                &floors,
+                &w.extra,
+            );
+            spread_w.write_plane(i, &w.out_spread)?;
+            let q = crate::inspect::select::plane_sensitivity(
+                |k| w.out_mean[k],
+                Some(|k: usize| w.out_spread[k]),
+                w.out_mean.len(),
+                &mut w.ratios,
+            );
+            sensitivity[i].store(q.to_bits(), Ordering::Relaxed);
+            if !loo.is_empty() {
+                source.reference_plane(i, &mut w.bufs)?;
+                loo.score_plane(i, &source, w, &floors, &limits[i])?;
+            }
+            Ok(())
+        },
+    )?;
     spread_w.finish()?;
+    drop((mean_r, lo_r, m2_r));
     let accumulate_seconds = accumulate_start.elapsed().as_secs_f64();
     info.sensitivity = Some(
         sensitivity
@@ -903,6 +1561,47 @@ pub(crate) fn run(
             .map(|q| f64::from_bits(q.load(Ordering::Relaxed)))
             .collect(),
     );
+    // Thresholds from the leave-one-out scores.
+    if !loo.is_empty() {
+        let maps = loo.into_maps();
+        let ratio = if inspection.threshold_high > 0.0 {
+            inspection.threshold_low / inspection.threshold_high
+        } else {
+            0.5
+        };
+        let cal = calibration::calibrate(
+            &calibration::NullScores {
+                maps: &maps,
+                width: width as usize,
+                height: height as usize,
+            },
+            inspection.false_reject_rate,
+            ratio,
+        );
+        if cal.threshold_high >= calibration::MAX_THRESHOLD {
+            warnings.push(format!(
+                "the golden parts differ from each other far more than their noise (leave-one-out scores up to {:.1}): thresholds clamped to {}; check the golden parts (a damaged or wrong part among them?)",
+                cal.max_scores.iter().copied().fold(0.0, f64::max),
+                calibration::MAX_THRESHOLD
+            ));
+        }
+        if n_full == 2 {
+            warnings.push(
+                "two parts: thresholds calibrated from one part against the other; four or more good parts make them trustworthy".to_string(),
+            );
+        }
+        info.thresholds = Some(cal);
+    } else if prior.is_none() && n_full >= 2 && !opts.calibrate {
+        info.thresholds = None;
+    }
+    // Warnings describe this build of the model: an extension's replace
+    // the old ones.
+    info.warnings.clear();
+    for w in warnings {
+        if !info.warnings.contains(&w) {
+            info.warnings.push(w);
+        }
+    }
     let json = serde_json::to_vec_pretty(&info)
         .map_err(|e| GoldenError::Options(format!("golden.json cannot be serialized: {e}")))?;
     write_synced(&tmp.path.join(INFO_FILE), &json)?;

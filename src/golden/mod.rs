@@ -27,22 +27,26 @@
 //!   one, never a mixture (`docs/golden-format.md`).
 
 mod builder;
+pub mod calibration;
 mod model;
 mod noise;
+pub mod noise_fit;
 mod welford;
 
 pub use builder::{registration_image, registration_image_of};
 pub use model::{
-    COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
-    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
+    COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, GoldenSettings,
+    INFO_FILE, M2_FILE, MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
+pub use calibration::ThresholdCalibration;
+pub use noise_fit::NoiseFit;
 pub use noise::NoiseModel;
 pub use welford::{RunningStats, sample_variance};
 
 use crate::abtf::AbtfError;
 use crate::inspect::planes::{AzimuthCompensation, RegistrationImage};
 use crate::inspect::{RegisterError, RegisterOptions, Rigid};
-use crate::profile::{Profile, Resample};
+use crate::profile::{InspectionSettings, Profile, Resample};
 use crate::resample::ResampleError;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -78,6 +82,16 @@ pub struct GoldenOptions {
     /// Set it to stop the work early; the call then fails with
     /// [`GoldenError::Cancelled`] and leaves the target untouched.
     pub cancel: Option<Arc<AtomicBool>>,
+    /// The inspection settings the model carries and calibrates its
+    /// thresholds for (score rank, limits, false-reject rate); `None`: the
+    /// shipped defaults. An extension keeps the model's own.
+    pub inspection: Option<InspectionSettings>,
+    /// What `golden.json` → `settings` records (the resolved profile and
+    /// where it came from); an extension keeps the model's own.
+    pub settings: Option<GoldenSettings>,
+    /// Score every part against the model of the others and set the
+    /// thresholds from the false-reject rate (models of two or more parts).
+    pub calibrate: bool,
 }
 
 impl GoldenOptions {
@@ -87,6 +101,14 @@ impl GoldenOptions {
     pub fn from_profile(profile: &Profile) -> Self {
         Self {
             register: RegisterOptions::for_profile(profile),
+            inspection: Some(profile.inspection.clone()),
+            settings: Some(GoldenSettings {
+                profile_toml: profile.to_toml_string(),
+                source: profile.source.as_ref().map_or_else(
+                    || format!("profile {}", profile.name),
+                    |p| format!("profile file {}", p.display()),
+                ),
+            }),
             ..Self::new(NoiseModel::from_profile(profile))
         }
     }
@@ -102,6 +124,9 @@ impl GoldenOptions {
             registration_image: RegistrationImage::NormalizedMidTheta,
             replace: false,
             cancel: None,
+            inspection: None,
+            settings: None,
+            calibrate: true,
         }
     }
 }

@@ -7,7 +7,9 @@
 //! files exactly what an extension needs to continue the accumulation, and
 //! lets the noise floor change without touching the data.
 
+use super::calibration::ThresholdCalibration;
 use super::noise::NoiseModel;
+use super::noise_fit::NoiseFit;
 use super::welford::sample_variance;
 use super::{GoldenError, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, SampleType};
@@ -114,6 +116,105 @@ pub struct GoldenInfo {
     /// a comparison computes it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensitivity: Option<Vec<f64>>,
+    /// Per plane and channel: stored value = reading × gain, from the
+    /// reference part's acquisition record (`build::AcquisitionRecord`);
+    /// absent for parts built without one (then the profile's
+    /// `exposure_s` stands in).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plane_gain: Option<Vec<Vec<f32>>>,
+    /// The sensor noise fitted from the parts (`golden::NoiseFit`); absent
+    /// for one-part models (the floor then comes from `noise_model`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_fit: Option<NoiseFit>,
+    /// The inspection settings the model was built with and where they came
+    /// from; `compare` uses them unless told otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<GoldenSettings>,
+    /// How the thresholds were calibrated from the parts (leave-one-out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thresholds: Option<ThresholdCalibration>,
+    /// What the build found worth saying (named warnings: too few parts to
+    /// calibrate, clipped blacks, exposures the data contradict).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+}
+
+/// The inspection settings a golden model carries (`golden.json` →
+/// `settings`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GoldenSettings {
+    /// The resolved profile as TOML (`Profile::to_toml_string`): what
+    /// `compare` inspects with when no `--profile` is given.
+    pub profile_toml: String,
+    /// Where the profile came from: `--profile ARG`, `part metadata`
+    /// (the ABTF's recorded profile), or `defaults` (a capture built
+    /// without a profile: the shipped defaults and the ABTF's geometry).
+    pub source: String,
+}
+
+impl GoldenInfo {
+    /// The gain (stored value per unit reading) of `plane`, channel `k`,
+    /// from the acquisition record; `None` for models without one.
+    pub fn plane_gain(&self, plane: usize, k: usize) -> Option<f64> {
+        let g = self.plane_gain.as_ref()?.get(plane)?;
+        g.get(k.min(g.len().checked_sub(1)?)).map(|&x| f64::from(x))
+    }
+
+    /// The floor variance of `plane`, channel `k`, as the coefficients of
+    /// `c0 + c1·max(x, 0) + c2·x²` in stored-value units: the fitted noise
+    /// scaled by the plane's gain (var(x) = g²·var(x / g)) where the model
+    /// has a fit, the declared noise model otherwise; the relative floor
+    /// and the storage quantization are added either way.
+    pub fn floor_coefficients(&self, plane: usize, k: usize) -> [f64; 3] {
+        let legacy = crate::inspect::deviation::floor_coefficients(&self.noise_model);
+        match (&self.noise_fit, self.plane_gain(plane, k)) {
+            (Some(fit), Some(g)) => {
+                let c = fit.channel(k);
+                let step = self.noise_model.storage_step;
+                let rel = self.noise_model.relative_floor;
+                [
+                    c.b * g * g + step * step / 12.0,
+                    c.a * g,
+                    c.c.max(rel * rel),
+                ]
+            }
+            _ => legacy,
+        }
+    }
+
+    /// The scoring limits of `plane` in stored-value units: saturated at
+    /// `saturation_level` of full scale (the plane's smallest channel gain),
+    /// dark below `dark_sigma` × the noise at zero signal (its largest).
+    /// Without an acquisition record a profile's `exposure_s` stands in for
+    /// the gain (1 / exposure), as before the record existed.
+    pub fn score_limits(
+        &self,
+        plane: usize,
+        channels: usize,
+        saturation_level: f64,
+        dark_sigma: f64,
+        exposure_fallback: f64,
+    ) -> crate::inspect::deviation::ScoreLimits {
+        let ch = channels.max(1);
+        let gains: Vec<f64> = (0..ch)
+            .map(|k| self.plane_gain(plane, k).unwrap_or(1.0 / exposure_fallback))
+            .collect();
+        let g_min = gains.iter().copied().fold(f64::INFINITY, f64::min);
+        let sat_reading = self
+            .noise_fit
+            .as_ref()
+            .map_or(1.0, |f| f.saturation_reading);
+        let dark0 = match (&self.noise_fit, self.plane_gain.is_some()) {
+            (Some(fit), true) => (0..ch)
+                .map(|k| fit.channel(k).b.sqrt() * gains[k])
+                .fold(0.0, f64::max),
+            _ => self.noise_model.sensor_variance(0.0).sqrt(),
+        };
+        crate::inspect::deviation::ScoreLimits {
+            saturated: (saturation_level * sat_reading * g_min) as f32,
+            dark: (dark_sigma * dark0) as f32,
+        }
+    }
 }
 
 /// What a model written before the key holds.
@@ -222,6 +323,24 @@ pub(crate) fn read_info(dir: &Path) -> Result<GoldenInfo, GoldenError> {
     info.noise_model
         .validate()
         .map_err(|why| invalid(&path, format!("noise_model.{why}")))?;
+    if let Some(fit) = &info.noise_fit {
+        fit.validate().map_err(|why| invalid(&path, why))?;
+    }
+    if let Some(g) = &info.plane_gain {
+        if let Some((i, bad)) = g
+            .iter()
+            .enumerate()
+            .find(|(_, v)| v.is_empty() || !v.iter().all(|&x| x.is_finite() && x > 0.0))
+        {
+            return Err(invalid(
+                &path,
+                format!("plane_gain[{i}] = {bad:?} (must be finite and > 0)"),
+            ));
+        }
+    }
+    if let Some(t) = &info.thresholds {
+        t.validate().map_err(|why| invalid(&path, why))?;
+    }
     Ok(info)
 }
 
@@ -307,6 +426,18 @@ impl GoldenModel {
                     ),
                 ));
             }
+        }
+        if let Some(g) = &info.plane_gain
+            && g.len() != mh.situations.len()
+        {
+            return Err(invalid(
+                &dir.join(INFO_FILE),
+                format!(
+                    "plane_gain has {} planes, the model {} situations",
+                    g.len(),
+                    mh.situations.len()
+                ),
+            ));
         }
         check_single_plane(&count_r, mh.width, mh.height)?;
         check_single_plane(&reference_r, mh.width, mh.height)?;

@@ -35,8 +35,8 @@
 
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
-    PixelAccum, PointTaps, PointWarp, ScoreLimits, ScorePass, SituationScore, SpreadModel, pixel_z,
-    score_plane,
+    PixelAccum, PlaneLimits, PointTaps, PointWarp, ScorePass, SituationScore, SpreadModel,
+    pixel_z, score_plane,
 };
 use super::fused::{MonoPass, fine_pass_mono, first_pass_mono, golden_plane, stored_f32};
 use super::normalize::{GainRows, estimate_gain, estimate_gain_frame};
@@ -52,7 +52,7 @@ use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register}
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
 use crate::golden::{GoldenError, GoldenModel};
 use crate::image_buf::ImageF32;
-use crate::profile::{Profile, Resample, SituationSelection};
+use crate::profile::{InspectionSettings, Profile, Resample, SituationSelection};
 use crate::resample::ResampleError;
 use image::GrayImage;
 use rayon::prelude::*;
@@ -288,7 +288,6 @@ pub fn compare(
     let t_start = Instant::now();
     let mut timings = Timings::default();
     let mut warnings = Vec::new();
-    let settings = &profile.inspection;
     let cancelled = || {
         opts.cancel
             .as_ref()
@@ -297,6 +296,8 @@ pub fn compare(
 
     // 1. Open and check.
     let golden = GoldenModel::open(golden_dir)?;
+    let effective = effective_settings(profile, &golden);
+    let settings = &effective;
     let reader = AbtfReader::open(sample)?;
     check_compatible(&golden, golden_dir, &reader, sample)?;
     collect_warnings(&golden, &reader, profile, &mut warnings);
@@ -342,10 +343,19 @@ pub fn compare(
     let t = Instant::now();
     let exposure = profile.acquisition.exposure_s;
     let noise = *golden.noise_model();
-    let lim = ScoreLimits {
-        saturated: (settings.saturation_level / exposure) as f32,
-        dark: (settings.dark_sigma * noise.sensor_variance(0.0).sqrt()) as f32,
-    };
+    let lims = PlaneLimits(
+        (0..n_sit)
+            .map(|i| {
+                golden.info().score_limits(
+                    i,
+                    ch,
+                    settings.saturation_level,
+                    settings.dark_sigma,
+                    exposure,
+                )
+            })
+            .collect(),
+    );
     let low = settings.threshold_low as f32;
     let rank = settings.score_rank as usize;
     // Which situations, in which pass.
@@ -393,7 +403,7 @@ pub fn compare(
         wmap: &wmap,
         blend: &blend,
         envelope,
-        lim: &lim,
+        lim: &lims,
         low,
         bad_per_plane: &bad_per_plane,
     };
@@ -406,7 +416,7 @@ pub fn compare(
             wmap: &wmap,
             blend: &blend,
             envelope,
-            lim: &lim,
+            lim: &lims,
             low,
             bad_per_plane: &bad_per_plane,
         };
@@ -474,8 +484,8 @@ pub fn compare(
                         &valid,
                         width as usize,
                         ch,
-                        lim.dark,
-                        lim.saturated,
+                        lims.at(i).dark,
+                        lims.at(i).saturated,
                         &mut scratch,
                     );
                     st.gain = g.gain;
@@ -501,7 +511,7 @@ pub fn compare(
                             &spread,
                             ch,
                             (1.0 / g.gain) as f32,
-                            &lim,
+                            lims.at(i),
                             low,
                             &mut acc,
                             &mut st,
@@ -559,7 +569,7 @@ pub fn compare(
                 wmap: &wmap,
                 blend: &blend,
                 envelope,
-                lim: &lim,
+                lim: &lims,
                 low,
                 bad_per_plane: &bad_per_plane,
             };
@@ -633,7 +643,7 @@ pub fn compare(
         method,
         &blend,
         envelope,
-        &lim,
+        &lims,
         low,
         &stats,
     )?;
@@ -751,6 +761,9 @@ pub fn compare(
         sample_path: sample,
         sample: reader.header(),
         profile,
+        inspection: settings,
+        threshold_source: threshold_source(profile, &golden),
+        limits: &lims,
         mm_per_px,
         resample: method,
     };
@@ -904,7 +917,7 @@ struct SparseContext<'a> {
     wmap: &'a WarpMap,
     blend: &'a AzimuthBlend,
     envelope: bool,
-    lim: &'a ScoreLimits,
+    lim: &'a PlaneLimits,
     low: f32,
     bad_per_plane: &'a [u64],
 }
@@ -1069,8 +1082,8 @@ fn score_sparse(
                     &gm,
                     &gv,
                     ch,
-                    ctx.lim.dark,
-                    ctx.lim.saturated,
+                    ctx.lim.at(i).dark,
+                    ctx.lim.at(i).saturated,
                     &mut scratch,
                 );
                 let mut st = SituationScore {
@@ -1108,7 +1121,7 @@ fn score_sparse(
                                 (None, None) => continue 'pixel,
                             };
                         }
-                        match pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, ctx.lim) {
+                        match pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, ctx.lim.at(i)) {
                             Ok(z) => {
                                 let a = z.abs();
                                 st.scored_px += 1;
@@ -1217,7 +1230,9 @@ fn collect_warnings(
             golden.profile_name()
         ));
     }
-    if profile.name != golden.profile_name() {
+    // A model built from captures without a profile carries its own
+    // settings; the profile compare inspects with is then made from them.
+    if profile.name != golden.profile_name() && !golden.profile_name().is_empty() {
         warnings.push(format!(
             "inspection profile {:?} is not the golden model's profile {:?}",
             profile.name,
@@ -1228,7 +1243,7 @@ fn collect_warnings(
         profile.acquisition.exposure_s,
         golden.noise_model().exposure_s,
     );
-    if (pe - ge).abs() > 1e-9 * ge.abs() {
+    if (pe - ge).abs() > 1e-9 * ge.abs() && golden.info().plane_gain.is_none() {
         warnings.push(format!(
             "profile exposure_s {pe} differs from the golden model's {ge}; saturation is judged with the profile's"
         ));
@@ -1246,6 +1261,34 @@ fn collect_warnings(
             "the golden model holds one part: its spread is the noise model's floor only".into(),
         );
     }
+    for w in &golden.info().warnings {
+        warnings.push(format!("golden model: {w}"));
+    }
+}
+
+/// Where the thresholds of a comparison came from (`summary.json` →
+/// `thresholds.source`).
+pub fn threshold_source(profile: &Profile, golden: &GoldenModel) -> String {
+    let i = &profile.inspection;
+    match (&golden.info().thresholds, i.explicit_thresholds) {
+        (_, true) => format!("profile {} (explicit)", profile.name),
+        (Some(c), false) => format!(
+            "calibrated: {} over {} golden parts, false-reject rate {} per part",
+            c.method, c.parts, c.false_reject_rate
+        ),
+        (None, false) => format!("profile {} defaults (the golden model is not calibrated)", profile.name),
+    }
+}
+
+/// The inspection settings a comparison uses: the profile's, with the
+/// golden model's calibrated thresholds unless the profile sets its own.
+pub fn effective_settings(profile: &Profile, golden: &GoldenModel) -> InspectionSettings {
+    let mut s = profile.inspection.clone();
+    if let (Some(c), false) = (&golden.info().thresholds, s.explicit_thresholds) {
+        s.threshold_high = c.threshold_high;
+        s.threshold_low = c.threshold_low;
+    }
+    s
 }
 
 /// Degrees by which a sample's rotation may lie outside the rotations of
@@ -1377,7 +1420,7 @@ fn angular_responses(
     method: Resample,
     blend: &AzimuthBlend,
     envelope: bool,
-    lim: &ScoreLimits,
+    lim: &PlaneLimits,
     low: f32,
     stats: &[SituationScore],
 ) -> Result<Vec<Vec<ResponseSample>>, CompareError> {
@@ -1523,7 +1566,7 @@ fn angular_responses(
                                 (None, None) => continue 'pixel,
                             };
                         }
-                        if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim) {
+                        if let Ok(z) = pixel_z(&s[..ch], &m[..ch], &sd[..ch], inv_gain, lim.at(i)) {
                             let zf = f64::from(z);
                             acc.sum_z += zf;
                             acc.sum_abs += zf.abs();

@@ -241,6 +241,23 @@ impl SpreadModel {
     /// channel's [`Self::m2_table`].
     #[inline]
     pub fn spread_at(&self, p: usize, mean: f32, m2: f32, table: &[f64]) -> f32 {
+        self.spread_at_with(p, mean, m2, table, self.floor, 0.0)
+    }
+
+    /// [`Self::spread_at`] with the floor coefficients `floor` (of
+    /// `a + b·max(x, 0) + c·x²`, e.g. a fitted noise model scaled to the
+    /// plane) and `extra` variance added before the predictive factor (the
+    /// misregistration term).
+    #[inline]
+    pub fn spread_at_with(
+        &self,
+        p: usize,
+        mean: f32,
+        m2: f32,
+        table: &[f64],
+        floor: [f64; 3],
+        extra: f32,
+    ) -> f32 {
         let sat = (self.w + 1) * (self.h + 1);
         let mut pooled =
             (box_sum(&table[..sat], self.corners[p]) * self.inv_dof[p]).max(0.0) as f32;
@@ -251,10 +268,39 @@ impl SpreadModel {
             pooled = pooled.max(full);
         }
         let local = (m2 * self.inv_nm1[p]).max(0.0);
-        let [a, b, c] = self.floor;
+        let [a, b, c] = floor;
         let x = f64::from(mean);
         let floor = (a + b * x.max(0.0) + c * x * x) as f32;
-        (local.max(floor).max(pooled) * self.predictive[p]).sqrt()
+        ((local.max(floor).max(pooled) + extra.max(0.0)) * self.predictive[p]).sqrt()
+    }
+
+    /// [`Self::spread_plane`] with per-channel floor coefficients and an
+    /// extra variance per sample (see [`Self::spread_at_with`]).
+    pub fn spread_plane_with(
+        &self,
+        mean: &[f32],
+        m2: &[f32],
+        out: &mut [f32],
+        table: &mut Vec<f64>,
+        floors: &[[f64; 3]],
+        extra: &[f32],
+    ) {
+        let ch = self.ch;
+        for k in 0..ch {
+            self.m2_table(k, |i| m2[i], table);
+            let floor = floors.get(k).copied().unwrap_or(self.floor);
+            for p in 0..self.w * self.h {
+                let i = p * ch + k;
+                out[i] = self.spread_at_with(
+                    p,
+                    mean[i],
+                    m2[i],
+                    table,
+                    floor,
+                    extra.get(i).copied().unwrap_or(0.0),
+                );
+            }
+        }
     }
 
     /// The spread of a whole plane from its mean and M2 (interleaved);
@@ -307,6 +353,25 @@ pub struct ScoreLimits {
     pub saturated: f32,
     /// Golden means below this are too dark to score.
     pub dark: f32,
+}
+
+/// Scoring limits per situation (plane order): each plane's gain maps full
+/// scale and the noise floor to other stored values when exposures or light
+/// intensities differ between situations.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlaneLimits(pub Vec<ScoreLimits>);
+
+impl PlaneLimits {
+    /// The same limits for `n` planes.
+    pub fn uniform(lim: ScoreLimits, n: usize) -> Self {
+        Self(vec![lim; n.max(1)])
+    }
+
+    /// The limits of plane `i` (the last for an index beyond the table).
+    #[inline]
+    pub fn at(&self, i: usize) -> &ScoreLimits {
+        &self.0[i.min(self.0.len() - 1)]
+    }
 }
 
 /// Largest |z| a comparison stores: a z beyond it (a stored spread far
@@ -540,6 +605,11 @@ impl PixelAccum {
                 if n == 0 { 0.0 } else { self.top[p * r + n - 1] }
             })
             .collect()
+    }
+
+    /// Scored situations per pixel.
+    pub fn scored_counts(&self) -> &[u32] {
+        &self.scored
     }
 
     /// Largest |z| per pixel.

@@ -20,7 +20,9 @@
 //! `situations.csv`, relative 1e-15) depend on the order.
 
 use super::compare::{CompareError, MAX_GAIN_FACTOR};
-use super::deviation::{MAX_ABS_Z, PixelAccum, ScoreLimits, ScorePass, SituationScore, clamp_z};
+use super::deviation::{
+    MAX_ABS_Z, PixelAccum, PlaneLimits, ScoreLimits, ScorePass, SituationScore, clamp_z,
+};
 use super::normalize::{
     GainEstimate, GainRows, MAX_GAIN_SAMPLES, MIN_GAIN_SAMPLES, MIN_RATIO_SIGNAL_FACTOR,
     estimate_gain_by, gain_rows, median, push_ratios,
@@ -644,7 +646,7 @@ pub struct MonoPass<'a> {
     pub blend: &'a AzimuthBlend,
     /// Judge compensated situations by the envelope.
     pub envelope: bool,
-    pub lim: &'a ScoreLimits,
+    pub lim: &'a PlaneLimits,
     pub low: f32,
     /// Non-finite stored values per sample plane.
     pub bad_per_plane: &'a [u64],
@@ -911,7 +913,6 @@ fn gains_mono(
     let sel: Vec<usize> = rows.pixels().collect();
     let fast_gain = rows.col_step == 1 && sel.len() <= MAX_GAIN_SAMPLES;
     let direct = f16_direct(pass.reader);
-    let floor = (pass.lim.dark * MIN_RATIO_SIGNAL_FACTOR).max(f32::MIN_POSITIVE);
     let parts: Vec<Vec<(usize, GainEstimate)>> = situations
         .par_chunks(chunk)
         .map(|chunk| {
@@ -930,6 +931,8 @@ fn gains_mono(
                     return Err(CompareError::Cancelled);
                 }
                 let recipe = pass.blend.recipe(i);
+                let lim = pass.lim.at(i);
+                let floor = (lim.dark * MIN_RATIO_SIGNAL_FACTOR).max(f32::MIN_POSITIVE);
                 // Warp the gain rows of each plane, then blend (the first
                 // pass's order of operations). f16: warped straight from
                 // the stored bytes; else decoded into a cache first.
@@ -980,7 +983,7 @@ fn gains_mono(
                             &mean[range.clone()],
                             &inside[range.clone()],
                             floor,
-                            pass.lim.saturated,
+                            lim.saturated,
                             &mut scratch,
                         );
                     }
@@ -1001,8 +1004,8 @@ fn gains_mono(
                     estimate_gain_by(
                         sel.len(),
                         1,
-                        pass.lim.dark,
-                        pass.lim.saturated,
+                        lim.dark,
+                        lim.saturated,
                         &mut scratch,
                         |k| inside[sel[k]] && values[at(sel[k])].is_finite(),
                         |k| (values[at(sel[k])], stored_f32(mean[sel[k]])),
@@ -1143,7 +1146,7 @@ fn score_band(
                 &mp,
                 i as u32,
                 gain,
-                pass.lim,
+                pass.lim.at(i),
                 pass.low,
                 &mut acc.view(o),
                 st,

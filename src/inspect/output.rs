@@ -67,6 +67,12 @@ pub struct SummaryContext<'a> {
     pub sample_path: &'a Path,
     pub sample: &'a AbtfHeader,
     pub profile: &'a Profile,
+    /// The settings the comparison used (the profile's, with calibrated
+    /// thresholds where it sets none).
+    pub inspection: &'a crate::profile::InspectionSettings,
+    pub threshold_source: String,
+    /// The scoring limits per situation.
+    pub limits: &'a super::deviation::PlaneLimits,
     pub mm_per_px: f64,
     pub resample: Resample,
 }
@@ -257,7 +263,7 @@ fn summary_json(
     clamped: usize,
     timings: &super::compare::Timings,
 ) -> Value {
-    let i = &ctx.profile.inspection;
+    let i = ctx.inspection;
     let golden = ctx.golden;
     let info = golden.info();
     let noise = golden.noise_model();
@@ -281,6 +287,12 @@ fn summary_json(
     let px_area = ctx.mm_per_px * ctx.mm_per_px;
     let max_score = r.anomaly.data.iter().copied().fold(0f32, f32::max);
     let exposure = ctx.profile.acquisition.exposure_s;
+    let range = |f: fn(&super::deviation::ScoreLimits) -> f32| {
+        let v = ctx.limits.0.iter().map(|l| f64::from(f(l)));
+        [v.clone().fold(f64::INFINITY, f64::min), v.fold(0.0, f64::max)]
+    };
+    let sat_range = range(|l| l.saturated);
+    let dark_range = range(|l| l.dark);
     json!({
         "format": SUMMARY_FORMAT,
         "version": SUMMARY_VERSION,
@@ -321,10 +333,16 @@ fn summary_json(
             "min_defect_area_px": if px_area > 0.0 { i.min_defect_area_mm2 / px_area } else { 0.0 },
             "closing_radius_px": i.closing_radius_px,
             "score_rank": i.score_rank,
+            "source": ctx.threshold_source,
+            "calibration": info.thresholds,
+            "false_reject_rate": i.false_reject_rate,
             "saturation_level": i.saturation_level,
-            "saturation_value": i.saturation_level / exposure,
+            "saturation_value": sat_range[0],
+            "saturation_value_range": sat_range,
             "dark_sigma": i.dark_sigma,
-            "dark_value": i.dark_sigma * noise.sensor_variance(0.0).sqrt(),
+            "dark_value": dark_range[1],
+            "dark_value_range": dark_range,
+            "limits_from": if info.plane_gain.is_some() { "the acquisition record's gain per situation and the noise fit (golden.json)" } else { "the profile's exposure_s and the golden model's noise_model" },
             "max_gain_factor": super::compare::MAX_GAIN_FACTOR,
             "max_defect_count": i.max_defect_count,
             "max_defect_area_mm2": i.max_defect_area_mm2,
@@ -357,6 +375,9 @@ fn summary_json(
             "updated_utc": info.updated_utc,
             "resample": info.resample.name(),
             "noise_model": noise,
+            "noise_fit": info.noise_fit,
+            "settings_source": info.settings.as_ref().map(|s| s.source.clone()),
+            "warnings": info.warnings,
             "width": golden.header().width,
             "height": golden.header().height,
             "channels": golden.header().channels,

@@ -19,7 +19,7 @@
 
 use crate::image_buf::ImageF32;
 use crate::profile::Profile;
-use crate::rig::{CaptureGeometry, FrameInfo, FrameLight, FrameSource, RigError};
+use crate::rig::{CaptureGeometry, DeclaredSensor, FrameInfo, FrameLight, FrameSource, RigError};
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -74,6 +74,43 @@ pub struct CaptureToml {
     pub part_id: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transfer: Option<Transfer>,
+    /// Sensor bits (1..=16): what the camera digitised, whatever the file's
+    /// container depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bit_depth: Option<u32>,
+    /// Code value of a dark pixel in the files (0..255 for 8-bit files,
+    /// 0..65535 for 16-bit ones, value units for float files); subtracted
+    /// before anything else: reading = (code − black) / (white − black).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub black_level: Option<f64>,
+    /// Code value of full scale (default: the file's largest code, 1.0 for
+    /// float files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub white_level: Option<f64>,
+    /// Full-well capacity, electrons.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_well_e: Option<f64>,
+    /// Read noise, electrons RMS.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub read_noise_e: Option<f64>,
+}
+
+impl CaptureToml {
+    /// The sensor the folder declares, if it declares any key of it.
+    pub fn declared_sensor(&self) -> Option<DeclaredSensor> {
+        let any = self.bit_depth.is_some()
+            || self.black_level.is_some()
+            || self.white_level.is_some()
+            || self.full_well_e.is_some()
+            || self.read_noise_e.is_some();
+        any.then_some(DeclaredSensor {
+            bit_depth: self.bit_depth,
+            black_level: self.black_level,
+            white_level: self.white_level,
+            full_well_e: self.full_well_e,
+            read_noise_e: self.read_noise_e,
+        })
+    }
 }
 
 /// A capture folder opened and validated; frames are decoded on demand.
@@ -88,6 +125,8 @@ pub struct FolderRig {
     files: Vec<PathBuf>,
     /// The `transfer` of capture.toml; `None` = per bit depth.
     transfer: Option<Transfer>,
+    /// The sensor keys of capture.toml.
+    sensor: Option<DeclaredSensor>,
 }
 
 /// One row of capture.csv or one light of the .lp file, before the images
@@ -218,6 +257,7 @@ impl FolderRig {
             frames,
             files,
             transfer: toml.transfer,
+            sensor: toml.declared_sensor(),
         })
     }
 
@@ -259,7 +299,11 @@ impl FrameSource for FolderRig {
             )));
         };
         let shown = self.dir.join(&frame.label);
-        let img = decode_image(path, &shown, self.transfer, self.geometry.channels)?;
+        let (mut img, code_max) =
+            decode_image_with_depth(path, &shown, self.transfer, self.geometry.channels)?;
+        if let Some(s) = &self.sensor {
+            apply_levels(&mut img, code_max, s.black_level, s.white_level, &shown)?;
+        }
         let [w, h] = self.geometry.camera_px;
         if (img.width, img.height) != (w, h) {
             return Err(invalid(
@@ -273,6 +317,45 @@ impl FrameSource for FolderRig {
     fn describe(&self) -> String {
         format!("folder:{}", self.dir.display())
     }
+
+    fn sensor(&self) -> Option<DeclaredSensor> {
+        self.sensor
+    }
+}
+
+/// Map decoded values through the declared black and white levels (code
+/// values of a file whose largest code is `code_max`): reading =
+/// (v − black) / (white − black), so a dark pixel reads 0 and full scale 1.
+/// Readings below 0 (noise around the black level) are kept: clipping them
+/// would bias dark means upward.
+fn apply_levels(
+    img: &mut ImageF32,
+    code_max: f32,
+    black: Option<f64>,
+    white: Option<f64>,
+    shown: &Path,
+) -> Result<(), RigError> {
+    if black.is_none() && white.is_none() {
+        return Ok(());
+    }
+    let b = black.unwrap_or(0.0) / f64::from(code_max);
+    let w = white.map_or(1.0, |w| w / f64::from(code_max));
+    if !(w > b) {
+        return Err(invalid(
+            shown,
+            format!(
+                "white_level {} is not above black_level {} (code values of this file, largest code {code_max})",
+                white.unwrap_or(f64::from(code_max)),
+                black.unwrap_or(0.0)
+            ),
+        ));
+    }
+    let scale = (1.0 / (w - b)) as f32;
+    let b = b as f32;
+    for v in &mut img.data {
+        *v = (*v - b) * scale;
+    }
+    Ok(())
 }
 
 // ---------------------------------------------------------------------------
@@ -589,6 +672,39 @@ fn read_capture_toml(path: &Path) -> Result<CaptureToml, RigError> {
             return Err(invalid(path, format!("roi_px = {r:?} has zero size")));
         }
     }
+    if let Some(b) = t.bit_depth {
+        if !(1..=16).contains(&b) {
+            return Err(invalid(path, format!("bit_depth = {b} must be 1..=16")));
+        }
+    }
+    for (key, v) in [("black_level", t.black_level), ("read_noise_e", t.read_noise_e)] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(path, format!("{key} = {v} must be finite and >= 0")));
+            }
+        }
+    }
+    for (key, v) in [("white_level", t.white_level), ("full_well_e", t.full_well_e)] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(path, format!("{key} = {v} must be finite and > 0")));
+            }
+        }
+    }
+    if let (Some(b), Some(w)) = (t.black_level, t.white_level) {
+        if w <= b {
+            return Err(invalid(
+                path,
+                format!("white_level = {w} must be above black_level = {b}"),
+            ));
+        }
+    }
+    if t.black_level.is_some_and(|b| b > 0.0) && t.transfer == Some(Transfer::Srgb) {
+        return Err(invalid(
+            path,
+            "black_level applies to linear images; it cannot be combined with transfer = \"srgb\"",
+        ));
+    }
     Ok(t)
 }
 
@@ -852,6 +968,18 @@ fn decode_image(
     transfer: Option<Transfer>,
     channels: u32,
 ) -> Result<ImageF32, RigError> {
+    decode_image_with_depth(path, shown, transfer, channels).map(|(img, _)| img)
+}
+
+/// [`decode_image`] and the file's largest code (255 for 8-bit samples,
+/// 65535 for 16-bit ones, 1 for float samples): what `black_level` and
+/// `white_level` are measured in.
+fn decode_image_with_depth(
+    path: &Path,
+    shown: &Path,
+    transfer: Option<Transfer>,
+    channels: u32,
+) -> Result<(ImageF32, f32), RigError> {
     let reader = open_reader(path, shown)?;
     let format = reader.format();
     let img = match reader.decode() {
@@ -859,7 +987,7 @@ fn decode_image(
         Err(e) => {
             if format == Some(ImageFormat::Tiff) {
                 if let Ok(img) = decode_tiff_float(path, transfer, channels) {
-                    return Ok(img);
+                    return Ok((img, 1.0));
                 }
             }
             return Err(image_err(shown, &e));
@@ -885,6 +1013,17 @@ fn decode_image(
         _ => v,
     };
     let w16 = |v: u16| wide(f32::from(v) / 65535.0);
+    let code_max = match &img {
+        DynamicImage::ImageLuma8(_)
+        | DynamicImage::ImageLumaA8(_)
+        | DynamicImage::ImageRgb8(_)
+        | DynamicImage::ImageRgba8(_) => 255.0,
+        DynamicImage::ImageLuma16(_)
+        | DynamicImage::ImageLumaA16(_)
+        | DynamicImage::ImageRgb16(_)
+        | DynamicImage::ImageRgba16(_) => 65535.0,
+        _ => 1.0,
+    };
     match &img {
         DynamicImage::ImageLuma8(b) => {
             fill(b.as_raw(), 1, 1, out_ch, |v| lut8[v as usize], &mut data)
@@ -910,12 +1049,15 @@ fn decode_image(
             fill(b.as_raw(), 3, 3, out_ch, wide, &mut data)
         }
     }
-    Ok(ImageF32 {
-        width: w,
-        height: h,
-        channels,
-        data,
-    })
+    Ok((
+        ImageF32 {
+            width: w,
+            height: h,
+            channels,
+            data,
+        },
+        code_max,
+    ))
 }
 
 /// Append the colour samples of interleaved `src` (`stride` samples per
@@ -1224,6 +1366,7 @@ pub(crate) fn capture_toml_text(
         mm_per_px: Some(geometry.mm_per_px),
         part_id: Some(geometry.part_id.clone()),
         transfer,
+        ..CaptureToml::default()
     };
     toml::to_string(&t).map_err(|e| invalid(toml_path, e.to_string()))
 }
@@ -1323,6 +1466,9 @@ impl FrameSource for TeeSource<'_> {
 
     fn describe(&self) -> String {
         self.inner.describe()
+    }
+    fn sensor(&self) -> Option<crate::rig::DeclaredSensor> {
+        self.inner.sensor()
     }
 }
 

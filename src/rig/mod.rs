@@ -71,4 +71,27 @@ pub trait FrameSource: Sync {
     fn load(&self, index: usize) -> Result<ImageF32, RigError>;
     /// A one-word description for the ABTF metadata ("sim", "folder:DIR").
     fn describe(&self) -> String;
+    /// What the rig declares about its sensor (capture.toml's sensor keys,
+    /// the virtual rig's profile); recorded in the ABTF for inspection.
+    fn sensor(&self) -> Option<DeclaredSensor> {
+        None
+    }
+}
+
+/// Sensor facts a rig may declare; every one optional. Inspection fits the
+/// noise from the golden parts and uses these only where the data cannot
+/// tell (a one-part golden model).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DeclaredSensor {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bit_depth: Option<u32>,
+    /// In the files' code values (see capture.toml).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub black_level: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub white_level: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_well_e: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub read_noise_e: Option<f64>,
 }

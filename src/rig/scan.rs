@@ -1059,6 +1059,9 @@ impl FrameSource for Named<'_> {
     fn describe(&self) -> String {
         self.name.clone()
     }
+    fn sensor(&self) -> Option<crate::rig::DeclaredSensor> {
+        self.inner.sensor()
+    }
 }
 
 // ---------------------------------------------------------------------------
@@ -1096,6 +1099,9 @@ impl FrameSource for ResumableTee<'_> {
     }
     fn describe(&self) -> String {
         self.inner.describe()
+    }
+    fn sensor(&self) -> Option<crate::rig::DeclaredSensor> {
+        self.inner.sensor()
     }
 }
 

@@ -298,6 +298,9 @@ impl FrameSource for ProgressSource<'_> {
     fn describe(&self) -> String {
         self.inner.describe()
     }
+    fn sensor(&self) -> Option<crate::rig::DeclaredSensor> {
+        self.inner.sensor()
+    }
 }
 
 /// A grey thumbnail of a linear frame (box-averaged, scaled to its maximum,

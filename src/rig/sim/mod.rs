@@ -948,6 +948,16 @@ impl FrameSource for SimRig {
     fn describe(&self) -> String {
         "sim".to_string()
     }
+
+    fn sensor(&self) -> Option<crate::rig::DeclaredSensor> {
+        Some(crate::rig::DeclaredSensor {
+            bit_depth: Some((self.sensor.levels + 1.0).log2().round() as u32),
+            black_level: None,
+            white_level: None,
+            full_well_e: Some(self.sensor.full_well_e),
+            read_noise_e: Some(self.sensor.read_noise_e),
+        })
+    }
 }
 
 #[cfg(test)]
