@@ -165,20 +165,34 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     args.extend(golden_parts.iter().map(|p| s(p)));
     let o = bin(&args);
     assert!(o.status.success(), "golden: {}", text(&o));
+    if std::env::var_os("ABTF_SHOW").is_some() {
+        eprintln!("{}", std::fs::read_to_string(golden.join("golden.json")).unwrap_or_default());
+    }
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(golden.join("golden.json")).unwrap()).unwrap();
     // The settings are the capture defaults, recorded in the model.
     let source = info["settings"]["source"].as_str().unwrap_or("");
     assert!(source.starts_with("defaults"), "settings source {source:?}");
-    // The noise fit finds this sensor (a = 1 / full well in readings).
+    // The noise fit finds this sensor's noise as the golden frame holds it
+    // (after back-rotation and registration, whose interpolation smooths it
+    // by up to 4×; part-to-part variation adds to it at bright readings).
     let fit = &info["noise_fit"];
     assert_eq!(fit["method"], "fit", "{fit}");
-    let a = fit["channels"][0]["a"].as_f64().unwrap();
-    let fw = 1.0 / a;
-    assert!(
-        (fw - FULL_WELL_E).abs() < 0.3 * FULL_WELL_E,
-        "fitted full well {fw:.0} e- (true {FULL_WELL_E}): {fit}"
+    let ch0 = &fit["channels"][0];
+    let (a, b, c) = (
+        ch0["a"].as_f64().unwrap(),
+        ch0["b"].as_f64().unwrap(),
+        ch0["c"].as_f64().unwrap(),
     );
+    for r in [0.1, 0.2, 0.4] {
+        let fitted = a * r + b + c * r * r;
+        let sensor = r / FULL_WELL_E + (READ_NOISE_E / FULL_WELL_E).powi(2);
+        let ratio = fitted / sensor;
+        assert!(
+            (0.25..4.0).contains(&ratio),
+            "fitted variance at reading {r}: {fitted:.3e}, sensor {sensor:.3e} (× {ratio:.2}): {fit}"
+        );
+    }
     // The exposures per ring are given and agree with the noise.
     let warnings = info["warnings"].to_string();
     assert!(!warnings.contains("exposure"), "{warnings}");
@@ -192,7 +206,7 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     // A good part passes, a scratched one fails: with the calibrated
     // thresholds, and the same per-situation limits.
     let good = part(root, "good", 900, &[], 1.0, &sensor);
-    let bad = part(root, "bad", 901, &["scratch:strong"], -1.0, &sensor);
+    let bad = part(root, "bad", 901, &["scratch:x=40,y=36,length=30,angle=30,width=1.5"], -1.0, &sensor);
     let r_good = root.join("r-good");
     let o = bin(&["compare", "--golden", s(&golden), "--sample", s(&good), "--out", s(&r_good)]);
     assert_eq!(o.status.code(), Some(0), "good part: {}", text(&o));

@@ -587,9 +587,9 @@ fn check_noise_fit(fit: &mut NoiseFit, record: Option<&AcquisitionRecord>) {
         }
     }
     for c in &fit.channels {
-        if c.residual > 0.5 {
+        if c.residual > 1.0 {
             fit.warnings.push(format!(
-                "the noise fit is poor (relative residual {:.2} over {} bins): the parts' variance is not Poisson–Gaussian in the reading (non-linear images, or a transfer other than the one declared?)",
+                "the noise fit is loose (relative residual {:.2} over {} bins): the parts' variance does not follow a·r + b + c·r² in the reading (non-linear images, or a transfer other than the one declared?); the floor follows the fit where it holds",
                 c.residual, c.bins
             ));
             break;
@@ -1396,6 +1396,10 @@ pub(crate) fn run(
                         if (s + i * 7919) % stride != 0 {
                             continue;
                         }
+                        // As the golden frame holds them: after the
+                        // build's back-rotation and the warp, whose
+                        // interpolation smooths the noise of both golden
+                        // parts and samples alike.
                         let g = source.gain(i, c);
                         samples.push(c, ring_of[i], w.mean[s] / g, w.m2[s] * inv / (g * g));
                     }
