@@ -30,6 +30,8 @@ fn scene() -> Profile {
 /// into 16-bit PNGs; exposure grows with θ (auto-exposure per ring).
 struct Sensor {
     declare: bool,
+    /// Black level in 12-bit codes.
+    black: f64,
 }
 
 fn ring_gain(ring: usize) -> f64 {
@@ -77,14 +79,14 @@ fn write_capture_scaled(
             .expect("ring");
         let k = ring_gain(ring) * scale;
         let img = rig.load(i).expect("frame");
-        let white = 4095.0 - BLACK_12;
+        let white = 4095.0 - sensor.black;
         let codes: Vec<u16> = img
             .data
             .iter()
             .map(|&r| {
                 let e = (f64::from(r) * k).clamp(0.0, 1.0) * FULL_WELL_E;
                 let e = e + e.sqrt() * n.sample(&mut rng) + READ_NOISE_E * n.sample(&mut rng);
-                let code = (BLACK_12 + e / FULL_WELL_E * white).round().clamp(0.0, 4095.0);
+                let code = (sensor.black + e / FULL_WELL_E * white).round().clamp(0.0, 4095.0);
                 (code as u16) * 16
             })
             .collect();
@@ -109,7 +111,7 @@ fn write_capture_scaled(
     if sensor.declare {
         toml += &format!(
             "bit_depth = 12\nblack_level = {:?}\nwhite_level = {:?}\nfull_well_e = {FULL_WELL_E:?}\nread_noise_e = {READ_NOISE_E:?}\n",
-            BLACK_12 * 16.0,
+            sensor.black * 16.0,
             4095.0 * 16.0
         );
     }
@@ -153,7 +155,10 @@ fn summary(dir: &Path) -> serde_json::Value {
 fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path();
-    let sensor = Sensor { declare: true };
+    let sensor = Sensor {
+        declare: true,
+        black: BLACK_12,
+    };
     let golden_parts: Vec<PathBuf> = (1..=4)
         .map(|k| {
             let r = rotation_across_tolerance(PLACEMENT_DEG, k, 4);
@@ -233,7 +238,10 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
 fn undeclared_mixed_exposures_and_a_lone_part_are_named() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path();
-    let sensor = Sensor { declare: false };
+    let sensor = Sensor {
+        declare: false,
+        black: BLACK_12,
+    };
     // The exposures differ per ring and between parts, but capture.csv
     // hides them.
     let parts: Vec<PathBuf> = (1..=3)
@@ -277,4 +285,31 @@ fn undeclared_mixed_exposures_and_a_lone_part_are_named() {
         "{}",
         info["warnings"]
     );
+}
+
+#[test]
+fn clipped_blacks_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path();
+    // No offset and a short exposure: the dark readings clip at code 0.
+    let sensor = Sensor {
+        declare: true,
+        black: 0.0,
+    };
+    let dir = root.join("cap-C1");
+    write_capture_scaled(&dir, "C1", 501, &[], 0.0, &sensor, 0.002);
+    let part = root.join("C1.abtf");
+    let o = bin(&["build", s(&dir), "--out", s(&part)]);
+    assert!(o.status.success(), "build: {}", text(&o));
+    let golden = root.join("golden");
+    let o = bin(&["golden", "--out", s(&golden), s(&part)]);
+    assert!(o.status.success(), "golden: {}", text(&o));
+    let info = std::fs::read_to_string(golden.join("golden.json")).unwrap();
+    assert!(info.contains("clipped blacks"), "no clipped-black warning: {info}");
+    // compare repeats it.
+    let r = root.join("r");
+    let o = bin(&["compare", "--golden", s(&golden), "--sample", s(&part), "--out", s(&r)]);
+    assert!(o.status.code().is_some_and(|c| c < 2), "compare: {}", text(&o));
+    let sj = std::fs::read_to_string(r.join("summary.json")).unwrap();
+    assert!(sj.contains("golden model: clipped blacks"), "{sj}");
 }

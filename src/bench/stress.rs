@@ -532,7 +532,14 @@ fn golden_options() -> GoldenOptions {
 
 /// Keys of summary.json that are null by design: the profile's source file
 /// (a shipped profile has none) and the coarse-to-fine summary (off).
-const NULLABLE: [&str; 2] = ["summary.profile.source", "summary.situations.coarse"];
+const NULLABLE: [&str; 6] = [
+    "summary.profile.source",
+    "summary.situations.coarse",
+    "summary.golden.noise_fit",
+    "summary.golden.settings_source",
+    "summary.thresholds.calibration",
+    "summary.thresholds.calibration.tail",
+];
 
 /// Every number of a JSON value is finite (serde_json writes NaN and ±∞ as
 /// null, so a null where a number belongs is also reported).

@@ -50,7 +50,7 @@ use crate::image_buf::ImageF32;
 use super::calibration;
 use super::noise_fit::{self, NoiseFit, NoiseSamples};
 use crate::build::AcquisitionRecord;
-use crate::inspect::deviation::{PixelAccum, ScoreLimits, SpreadModel};
+use crate::inspect::deviation::{PixelAccum, ScoreLimits, SpreadModel, misregistration_variance};
 use crate::profile::{InspectionSettings, Profile};
 use crate::inspect::planes::{
     AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
@@ -505,11 +505,6 @@ const BRIGHTNESS_WARN: f64 = 1.15;
 /// The θ rings' shot-noise estimates may differ by this factor before the
 /// exposures are said to contradict the data.
 const RING_RATIO_WARN: f64 = 1.6;
-/// Standard deviation of the residual misregistration, golden pixels: the
-/// spread gets σ²·|∇μ|² so that edges and fine texture, where a tenth of a
-/// pixel changes the value, do not fire (`docs/golden-format.md`).
-pub const MISREGISTRATION_PX: f64 = 0.15;
-
 /// The inspection defaults of a model built without settings.
 fn default_inspection() -> InspectionSettings {
     Profile::from_toml_str(
@@ -624,37 +619,6 @@ fn count_values(
     }
 }
 
-/// σ²_reg·|∇μ|² per sample of `mean` (interleaved, `ch` channels, rows of
-/// `width` pixels), central differences inside, one-sided at the border.
-pub fn misregistration_variance(mean: &[f32], width: usize, ch: usize, out: &mut Vec<f32>) {
-    out.clear();
-    out.resize(mean.len(), 0.0);
-    let w = width.max(1);
-    let h = mean.len() / (w * ch).max(1);
-    let s2 = (MISREGISTRATION_PX * MISREGISTRATION_PX) as f32;
-    let at = |x: usize, y: usize, c: usize| mean[(y * w + x) * ch + c];
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..ch {
-                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
-                let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-                let gx = if x1 > x0 {
-                    (at(x1, y, c) - at(x0, y, c)) / (x1 - x0) as f32
-                } else {
-                    0.0
-                };
-                let gy = if y1 > y0 {
-                    (at(x, y1, c) - at(x, y0, c)) / (y1 - y0) as f32
-                } else {
-                    0.0
-                };
-                let v = s2 * (gx * gx + gy * gy);
-                out[(y * w + x) * ch + c] = if v.is_finite() { v } else { 0.0 };
-            }
-        }
-    }
-}
-
 /// Buffers of one part plane on its way into the golden frame.
 struct PlaneBufs {
     /// The plane in the part's frame (blended over φ for a part with
@@ -699,6 +663,8 @@ struct PartSource<'a> {
     masks: &'a [Option<Vec<bool>>],
     resample: crate::profile::Resample,
     prior: Option<&'a GoldenModel>,
+    /// Normalize part planes to the reference (`GoldenOptions::normalize_gain`).
+    normalize_gain: bool,
     /// Per plane and channel, stored value per unit reading (the model's
     /// `plane_gain`); `None`: 1 / `exposure_s` everywhere.
     plane_gain: Option<Vec<Vec<f32>>>,
@@ -756,6 +722,7 @@ impl PartSource<'_> {
         k: usize,
         i: usize,
         b: &'b mut PlaneBufs,
+        measure: bool,
     ) -> Result<(&'b [f32], Option<&'b [bool]>), GoldenError> {
         self.decode(k, i, b)?;
         let placement = &self.placements[k];
@@ -779,7 +746,7 @@ impl PartSource<'_> {
                 (&mut b.warped.data, Some(&b.valid))
             }
         };
-        if !(is_reference && self.prior.is_none()) {
+        if (self.normalize_gain || measure) && !(is_reference && self.prior.is_none()) {
             let ch = self.channels;
             let sat = (0..ch)
                 .map(|c| 0.95 * self.gain(i, c))
@@ -796,8 +763,10 @@ impl PartSource<'_> {
             );
             let ok = g.samples >= crate::inspect::normalize::MIN_GAIN_SAMPLES
                 && (0.5..=2.0).contains(&g.gain);
-            if ok && g.gain != 1.0 {
+            if ok {
                 b.last_gain = g.gain;
+            }
+            if ok && g.gain != 1.0 && self.normalize_gain {
                 let inv = (1.0 / g.gain) as f32;
                 for v in values.iter_mut() {
                     *v *= inv;
@@ -895,7 +864,7 @@ impl LooSet {
         let ch = source.channels;
         let width = source.width;
         for (slot, &k) in self.parts.iter().enumerate() {
-            let (x, valid) = source.part_plane(k, i, &mut w.bufs)?;
+            let (x, valid) = source.part_plane(k, i, &mut w.bufs, false)?;
             let x = x.to_vec();
             let valid: Vec<bool> = match valid {
                 Some(v) => v.to_vec(),
@@ -1318,13 +1287,14 @@ pub(crate) fn run(
         masks: &masks,
         resample,
         prior,
+        normalize_gain: opts.normalize_gain,
         plane_gain: info.plane_gain.clone(),
         exposure_s: info.noise_model.exposure_s,
         width: width as usize,
         channels: ch,
     };
 
-    // Per part and situation, the gain it was normalized by.
+    // Per part and situation, its gain against the reference.
     let part_gains: Vec<std::sync::Mutex<Vec<f64>>> = inputs
         .iter()
         .map(|_| std::sync::Mutex::new(vec![1.0; situations]))
@@ -1349,7 +1319,7 @@ pub(crate) fn run(
             let mut samples = NoiseSamples::new(ch);
             source.reference_plane(i, &mut w.bufs)?;
             for k in 0..inputs.len() {
-                let (values, valid) = source.part_plane(k, i, &mut w.bufs)?;
+                let (values, valid) = source.part_plane(k, i, &mut w.bufs, true)?;
                 fold_plane(values, valid, ch, &mut w.mean, &mut w.m2, &mut w.n);
                 count_values(values, valid, ch, |k2| source.gain(i, k2), &mut samples);
                 if let Ok(mut g) = part_gains[k].lock() {
@@ -1550,7 +1520,9 @@ pub(crate) fn run(
             );
             sensitivity[i].store(q.to_bits(), Ordering::Relaxed);
             if !loo.is_empty() {
-                source.reference_plane(i, &mut w.bufs)?;
+                if opts.normalize_gain {
+                    source.reference_plane(i, &mut w.bufs)?;
+                }
                 loo.score_plane(i, &source, w, &floors, &limits[i])?;
             }
             Ok(())

@@ -92,6 +92,12 @@ pub struct GoldenOptions {
     /// Score every part against the model of the others and set the
     /// thresholds from the false-reject rate (models of two or more parts).
     pub calibrate: bool,
+    /// Divide each part's plane by its gain against the reference before it
+    /// is accumulated (LED drift between scans is then not part variation).
+    /// Off by default: a model so built is no longer exactly the sum of its
+    /// parts (an extension normalizes to the model's mean, a new build to the
+    /// reference part), and it is not yet measured on the benchmarks.
+    pub normalize_gain: bool,
 }
 
 impl GoldenOptions {
@@ -127,6 +133,7 @@ impl GoldenOptions {
             inspection: None,
             settings: None,
             calibrate: true,
+            normalize_gain: false,
         }
     }
 }

@@ -166,9 +166,6 @@ impl NoiseFit {
                     return Err(format!("noise_fit.channels[{k}].{key} = {v} (must be finite and >= 0)"));
                 }
             }
-            if !(c.b > 0.0 || c.a > 0.0) {
-                return Err(format!("noise_fit.channels[{k}]: a and b are both 0"));
-            }
             // A variance above full scale squared at zero signal is no
             // sensor: refuse rather than score nothing.
             if c.b >= 1.0 || c.a >= 1.0 {

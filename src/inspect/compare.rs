@@ -36,7 +36,7 @@
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
     PixelAccum, PlaneLimits, PointTaps, PointWarp, ScorePass, SituationScore, SpreadModel,
-    pixel_z, score_plane,
+    misregistration_var_at, misregistration_variance, pixel_z, score_plane,
 };
 use super::fused::{MonoPass, fine_pass_mono, first_pass_mono, golden_plane, stored_f32};
 use super::normalize::{GainRows, estimate_gain, estimate_gain_frame};
@@ -439,6 +439,7 @@ pub fn compare(
                 let mut spread = vec![0f32; spp];
                 let mut scratch = Vec::new();
                 let mut sat = Vec::new();
+                let mut extra = Vec::new();
                 // A part plane as the cache holds it: decoded and warped into
                 // the golden frame (a warp is linear: blending warped planes is
                 // warping the blend; the second pass blends in the same order).
@@ -472,7 +473,11 @@ pub fn compare(
                     // the same computed here.
                     if !golden.stored_spread_plane(i, &mut spread)? {
                         golden.m2_plane(i, &mut m2)?;
-                        spread_model.spread_plane(&mean, &m2, &mut spread, &mut sat);
+                        let floors: Vec<[f64; 3]> =
+                            (0..ch).map(|k| golden.info().floor_coefficients(i, k)).collect();
+                        misregistration_variance(&mean, width as usize, ch, &mut extra);
+                        spread_model
+                            .spread_plane_with(&mean, &m2, &mut spread, &mut sat, &floors, &extra);
                     }
                     // The gain from the interpolated value, also for the
                     // envelope: the uncompensated one is biased by the very
@@ -1005,6 +1010,7 @@ fn score_sparse(
     let g = ctx.golden;
     let h = g.header();
     let (w, ch) = (h.width as usize, h.channels as usize);
+    let (gw, gh) = (w, h.height as usize);
     let n_px = w * h.height as usize;
     let spp = n_px * ch;
     // In the blend's order, so that a worker's consecutive situations share
@@ -1114,10 +1120,14 @@ fn score_sparse(
                             };
                             sd[k] = match (&sdv, &m2v) {
                                 (Some(v), _) => v.get(p * ch + k),
-                                (None, Some(m2v)) => {
-                                    ctx.spread
-                                        .spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
-                                }
+                                (None, Some(m2v)) => ctx.spread.spread_at_with(
+                                    p,
+                                    m[k],
+                                    m2v.get(p * ch + k),
+                                    &tables[k],
+                                    g.info().floor_coefficients(i, k),
+                                    misregistration_var_at(|j| mv.get(j), gw, gh, ch, p, k),
+                                ),
                                 (None, None) => continue 'pixel,
                             };
                         }
@@ -1560,9 +1570,21 @@ fn angular_responses(
                             };
                             sd[k] = match (sd_plane, &m2v) {
                                 (Some(v), _) => stored_f32(v[p * ch + k]),
-                                (None, Some(m2v)) => {
-                                    spread.spread_at(p, m[k], m2v.get(p * ch + k), &tables[k])
-                                }
+                                (None, Some(m2v)) => spread.spread_at_with(
+                                    p,
+                                    m[k],
+                                    m2v.get(p * ch + k),
+                                    &tables[k],
+                                    golden.info().floor_coefficients(i, k),
+                                    misregistration_var_at(
+                                        |j| stored_f32(mean[j]),
+                                        w,
+                                        h.height as usize,
+                                        ch,
+                                        p,
+                                        k,
+                                    ),
+                                ),
                                 (None, None) => continue 'pixel,
                             };
                         }

@@ -111,6 +111,56 @@ pub struct SpreadModel {
     floor: [f64; 3],
 }
 
+/// Standard deviation of the residual misregistration, golden pixels: the
+/// spread gets σ²·|∇m|² so that edges and fine texture, where a tenth of a
+/// pixel changes the value, do not fire (`docs/golden-format.md`).
+pub const MISREGISTRATION_PX: f64 = 0.15;
+
+/// σ²_reg·|∇m|² of channel `k` at pixel `p` of a `w` × `h` plane of `ch`
+/// interleaved channels read through `get(sample index)`: central
+/// differences inside, one-sided at the border; 0 where not finite.
+#[inline]
+pub fn misregistration_var_at(
+    get: impl Fn(usize) -> f32,
+    w: usize,
+    h: usize,
+    ch: usize,
+    p: usize,
+    k: usize,
+) -> f32 {
+    let (x, y) = (p % w, p / w);
+    let at = |x: usize, y: usize| get((y * w + x) * ch + k);
+    let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
+    let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+    let gx = if x1 > x0 {
+        (at(x1, y) - at(x0, y)) / (x1 - x0) as f32
+    } else {
+        0.0
+    };
+    let gy = if y1 > y0 {
+        (at(x, y1) - at(x, y0)) / (y1 - y0) as f32
+    } else {
+        0.0
+    };
+    let s2 = (MISREGISTRATION_PX * MISREGISTRATION_PX) as f32;
+    let v = s2 * (gx * gx + gy * gy);
+    if v.is_finite() { v } else { 0.0 }
+}
+
+/// [`misregistration_var_at`] of every sample of `mean` (rows of `width`
+/// pixels) into `out`.
+pub fn misregistration_variance(mean: &[f32], width: usize, ch: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(mean.len(), 0.0);
+    let w = width.max(1);
+    let h = mean.len() / (w * ch).max(1);
+    for p in 0..w * h {
+        for k in 0..ch {
+            out[p * ch + k] = misregistration_var_at(|j| mean[j], w, h, ch, p, k);
+        }
+    }
+}
+
 /// Summed-area table of `(w + 1) × (h + 1)` for `f(pixel)`.
 fn integral(w: usize, h: usize, f: impl Fn(usize) -> f64, out: &mut Vec<f64>) {
     out.clear();
