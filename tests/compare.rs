@@ -2205,3 +2205,421 @@ fn registration_is_within_a_tenth_of_a_pixel_on_brushed_steel() {
     }
     eprintln!("{}", report.join("\n"));
 }
+
+/// A rotationally symmetric part of brushed metal: a raised ring (the only
+/// design feature, centred off the image centre) on a surface brushed along
+/// +u, whose brushing micro-texture (streaks, a slow wander of the brushing
+/// direction, albedo blotches) is drawn per part. Shaded with anisotropic
+/// GGX (α 0.08 along the brushing, 0.3 across) plus a dark diffuse term,
+/// with a 1 % LED drift per situation and 1 % pixel noise. A part with
+/// `golden_from_sample` T shows at sample pixel s, in its situation at
+/// sample-frame azimuth φ_s, the part point g = T(s) lit from φ_s + ψ
+/// (ψ = T.rotation_deg), as in `aniso`.
+mod symmetric {
+    use super::*;
+    use abtf_inspect::golden::NoiseModel;
+    use abtf_inspect::lighting::SituationTable;
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+
+    pub const SIZE: u32 = 96;
+
+    /// 5 LED rings × 12 turntable steps of 30°.
+    pub fn table() -> SituationTable {
+        let phis: Vec<f64> = (0..12).map(|k| 30.0 * k as f64).collect();
+        SituationTable::from_grid(&[10.0, 25.0, 40.0, 55.0, 70.0], &phis)
+    }
+
+    pub fn noise() -> NoiseModel {
+        NoiseModel {
+            exposure_s: 0.01,
+            full_well_e: 1.0e5,
+            read_noise_e: 5.0,
+            bit_depth: 12,
+            relative_floor: 0.01,
+            storage_step: 0.0,
+        }
+    }
+
+    /// The per-part micro-texture.
+    struct Texture {
+        /// (amplitude px, wavenumber across rad/px, phase, along wavenumber)
+        streaks: Vec<(f64, f64, f64, f64)>,
+        wander: [(f64, f64, f64); 2],
+        blotch: [(f64, f64, f64); 3],
+    }
+
+    impl Texture {
+        fn new(seed: u64) -> Self {
+            let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+            let streaks = (0..24)
+                .map(|_| {
+                    let k = rng.random_range(0.3..2.0);
+                    (
+                        0.05 / k,
+                        k,
+                        rng.random_range(0.0..std::f64::consts::TAU),
+                        rng.random_range(-0.02..0.02),
+                    )
+                })
+                .collect();
+            let mut wave = || {
+                (
+                    rng.random_range(0.02..0.08),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                )
+            };
+            Self {
+                streaks,
+                wander: [wave(), wave()],
+                blotch: [wave(), wave(), wave()],
+            }
+        }
+
+        /// Brushing direction (rad, y up) at part point (x, y up).
+        fn tangent(&self, x: f64, y: f64) -> f64 {
+            self.wander
+                .iter()
+                .map(|&(k, d, p)| 0.02 * (k * (x * d.cos() + y * d.sin()) + p).sin())
+                .sum()
+        }
+
+        /// Height (px) and its gradient at part point (x, y up).
+        fn height(&self, x: f64, y: f64) -> (f64, [f64; 2]) {
+            let tau = self.tangent(x, y);
+            let (s, c) = tau.sin_cos();
+            let (along, across) = (x * c + y * s, -x * s + y * c);
+            let (mut h, mut ga, mut gc) = (0.0, 0.0, 0.0);
+            for &(a, k, p, ka) in &self.streaks {
+                let arg = k * across + ka * along + p;
+                h += a * arg.sin();
+                gc += a * k * arg.cos();
+                ga += a * ka * arg.cos();
+            }
+            // Back to (x, y): ∂/∂x = c ∂/∂along − s ∂/∂across.
+            (h, [c * ga - s * gc, s * ga + c * gc])
+        }
+
+        fn albedo(&self, x: f64, y: f64) -> f64 {
+            let b: f64 = self
+                .blotch
+                .iter()
+                .map(|&(k, d, p)| (0.5 * k * (x * d.cos() + y * d.sin()) + p).sin())
+                .sum();
+            0.05 * (1.0 + 0.1 * b)
+        }
+    }
+
+    /// Ring: radius 26 px, Gaussian cross-section 3 px wide, 2 px high,
+    /// centred at part pixel (51.5, 45.5) (y down).
+    fn ring(gx: f64, gy: f64) -> [f64; 2] {
+        let (dx, dy) = (gx - 51.5, -(gy - 45.5));
+        let r = dx.hypot(dy).max(1e-9);
+        let u = (r - 26.0) / 3.0;
+        let dh = 2.0 * (-u * u).exp() * (-2.0 * u / 3.0);
+        [dh * dx / r, dh * dy / r]
+    }
+
+    /// Radiance at part pixel g (y down) lit from part-frame (θ, φ).
+    fn shade(tex: &Texture, g: [f64; 2], theta: f64, phi: f64, kind: Kind) -> f64 {
+        let (x, y) = (g[0], -g[1]);
+        let (_, gs) = tex.height(x, y);
+        let gr = if kind == Kind::Unrelated {
+            [0.0, 0.0]
+        } else {
+            ring(g[0], g[1])
+        };
+        let isotropic = kind != Kind::Brushed;
+        let (hx, hy) = (gs[0] + gr[0], gs[1] + gr[1]);
+        let n = glam::DVec3::new(-hx, -hy, 1.0).normalize();
+        let tau = tex.tangent(x, y);
+        let t0 = glam::DVec3::new(tau.cos(), tau.sin(), 0.0);
+        let t = (t0 - n * n.dot(t0)).normalize();
+        let b = n.cross(t);
+        let (st, ct) = theta.to_radians().sin_cos();
+        let (sp, cp) = phi.to_radians().sin_cos();
+        let l = glam::DVec3::new(st * cp, st * sp, ct);
+        let h = (l + glam::DVec3::Z).normalize();
+        let nl = n.dot(l).max(0.0);
+        let (at, ab) = if isotropic { (0.2, 0.2) } else { (0.08, 0.3) };
+        let (ht, hb, hn) = (h.dot(t), h.dot(b), h.dot(n));
+        let q = ht * ht / (at * at) + hb * hb / (ab * ab) + hn * hn;
+        let d = 1.0 / (std::f64::consts::PI * at * ab * q * q);
+        let spec = if nl > 0.0 { 0.6 * d / (4.0 * n.z) } else { 0.0 };
+        let albedo = if kind == Kind::Unrelated {
+            0.3 * (1.0 + 0.5 * ((0.3 * x).sin() * (0.23 * y).cos()))
+        } else {
+            tex.albedo(x, y)
+        };
+        10.0 * (albedo * nl + spec)
+    }
+
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    pub enum Kind {
+        Brushed,
+        /// The same ring with isotropic GGX (α 0.2).
+        Isotropic,
+        /// Another product: no ring, isotropic, a strong albedo pattern.
+        Unrelated,
+    }
+
+    /// Write a part with its own micro-texture (`texture_seed`) placed with
+    /// `golden_from_sample` t.
+    pub fn write_part(
+        path: &Path,
+        table: &SituationTable,
+        t: Rigid,
+        texture_seed: u64,
+        kind: Kind,
+    ) {
+        let tex = Texture::new(texture_seed);
+        let c = Rigid::image_center(SIZE, SIZE);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(texture_seed ^ 0xABCD);
+        let unit = Normal::new(0.0, 1.0).unwrap();
+        let planes: Vec<Vec<f32>> = table
+            .situations()
+            .iter()
+            .map(|sit| {
+                let drift = 1.0 + 0.01 * unit.sample(&mut rng);
+                let mut plane = Vec::with_capacity((SIZE * SIZE) as usize);
+                for y in 0..SIZE {
+                    for x in 0..SIZE {
+                        let g = t.apply(c, [f64::from(x), f64::from(y)]);
+                        let v = shade(&tex, g, sit.theta_deg, sit.phi_deg + t.rotation_deg, kind);
+                        let v = v * drift * (1.0 + 0.01 * unit.sample(&mut rng));
+                        plane.push(v as f32);
+                    }
+                }
+                plane
+            })
+            .collect();
+        let header = AbtfHeader {
+            width: SIZE,
+            height: SIZE,
+            channels: 1,
+            sample_type: SampleType::F32,
+            value_scale: 1.0,
+            mm_per_px: 0.1,
+            situations: table.clone(),
+            metadata: Metadata {
+                part_id: path.file_stem().unwrap().to_string_lossy().into_owned(),
+                profile: "quick".into(),
+                ..Metadata::default()
+            },
+        };
+        write_abtf(path, header, &planes).unwrap();
+    }
+
+    /// Golden parts: own textures, placed within ±0.6° and ±1 px.
+    pub const GOLDEN: [(f64, f64, f64); 3] = [(0.0, 0.0, 0.0), (0.7, -0.4, 0.5), (-0.5, 0.9, -0.6)];
+
+    pub fn golden(
+        dir: &Path,
+        name: &str,
+        kind: Kind,
+        register: abtf_inspect::inspect::RegisterOptions,
+    ) -> (PathBuf, Vec<PathBuf>) {
+        let parts: Vec<PathBuf> = GOLDEN
+            .iter()
+            .enumerate()
+            .map(|(k, &(dx, dy, r))| {
+                let p = dir.join(format!("{name}-good-{k}.abtf"));
+                write_part(&p, &table(), Rigid::new(dx, dy, r), 10 + k as u64, kind);
+                p
+            })
+            .collect();
+        let g = dir.join(format!("{name}-golden"));
+        let mut go = GoldenOptions::new(noise());
+        go.register = register;
+        build_golden(&parts, &g, &go).unwrap();
+        (g, parts)
+    }
+}
+
+/// Registration options of the image path alone (the rotation is never in
+/// doubt, so the angular response is never asked).
+fn image_only(
+    mut o: abtf_inspect::inspect::RegisterOptions,
+) -> abtf_inspect::inspect::RegisterOptions {
+    o.min_rotation_conditioning = 0.0;
+    o
+}
+
+#[test]
+fn a_symmetric_brushed_part_takes_its_rotation_from_the_angular_response() {
+    let dir = tempfile::tempdir().unwrap();
+    let profile = quick();
+    let reg = CompareOptions::from_profile(&profile).register;
+    let (golden, _) =
+        symmetric::golden(dir.path(), "brushed", symmetric::Kind::Brushed, reg.clone());
+    let (golden_img, _) = symmetric::golden(
+        dir.path(),
+        "brushed-img",
+        symmetric::Kind::Brushed,
+        image_only(reg.clone()),
+    );
+    // The golden build registers its parts the same way.
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(golden.join("golden.json")).unwrap())
+            .unwrap();
+    for (k, &(_, _, r)) in symmetric::GOLDEN.iter().enumerate().skip(1) {
+        let got = info["parts"][k]["golden_from_sample"]["rotation_deg"]
+            .as_f64()
+            .unwrap();
+        eprintln!("golden part {k}: rotation {got:.3} (true {r})");
+        assert!(
+            (got - r).abs() < 0.2,
+            "golden part {k}: rotation {got}, true {r}"
+        );
+    }
+    let mut worst_angular: f64 = 0.0;
+    let mut worst_image: f64 = 0.0;
+    let mut image_failures = 0;
+    for (k, &(dx, dy, psi)) in [
+        (1.2, -0.7, -2.8),
+        (-0.6, 1.1, -1.6),
+        (0.4, 0.3, -0.5),
+        (-1.3, -0.9, 1.1),
+        (0.8, 1.4, 2.9),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let sample = dir.path().join(format!("turned-{k}.abtf"));
+        symmetric::write_part(
+            &sample,
+            &symmetric::table(),
+            Rigid::new(dx, dy, psi),
+            100 + k as u64,
+            symmetric::Kind::Brushed,
+        );
+        let mut opts = CompareOptions::from_profile(&profile);
+        opts.register = image_only(reg.clone());
+        match compare(
+            &golden_img,
+            &sample,
+            &profile,
+            &dir.path().join(format!("img-{k}")),
+            &opts,
+        ) {
+            Ok(r) => {
+                let e = (r.registration.golden_from_sample.rotation_deg - psi).abs();
+                eprintln!(
+                    "ψ {psi}: image only {:.3} (error {e:.3}), rotation conditioning {:.4}, ncc {:.3}",
+                    r.registration.golden_from_sample.rotation_deg,
+                    r.registration.rotation_conditioning,
+                    r.registration.ncc
+                );
+                worst_image = worst_image.max(e);
+            }
+            Err(e) => {
+                eprintln!("ψ {psi}: image only fails: {e}");
+                image_failures += 1;
+            }
+        }
+        let out = dir.path().join(format!("ang-{k}"));
+        let r = compare(
+            &golden,
+            &sample,
+            &profile,
+            &out,
+            &CompareOptions::from_profile(&profile),
+        )
+        .unwrap_or_else(|e| panic!("ψ {psi}: a good part must register: {e}"));
+        let reg = &r.registration;
+        let got = reg.golden_from_sample.rotation_deg;
+        let e = (got - psi).abs();
+        eprintln!(
+            "ψ {psi}: {:?} {got:.3} (error {e:.3}), angular {:?}",
+            reg.rotation_source, reg.angular
+        );
+        worst_angular = worst_angular.max(e);
+        let s = summary(&out);
+        assert_eq!(
+            s["registration"]["rotation_source"],
+            reg.rotation_source.name()
+        );
+        check_results(&out, r.verdict);
+    }
+    eprintln!(
+        "worst rotation error: angular {worst_angular:.3}°, image only {worst_image:.3}° ({image_failures} failed)"
+    );
+    assert!(worst_angular < 0.2, "worst rotation error {worst_angular}");
+    assert!(
+        image_failures > 0 || worst_image > 0.5,
+        "the image path alone should be off on this part: worst {worst_image}"
+    );
+
+    // A wrong part (another texture, no ring, isotropic) still does not
+    // register.
+    let wrong = dir.path().join("wrong.abtf");
+    symmetric::write_part(
+        &wrong,
+        &symmetric::table(),
+        Rigid::IDENTITY,
+        7,
+        symmetric::Kind::Unrelated,
+    );
+    let e = compare(
+        &golden,
+        &wrong,
+        &profile,
+        &dir.path().join("wrong-out"),
+        &CompareOptions::from_profile(&profile),
+    )
+    .unwrap_err();
+    eprintln!("wrong part: {e}");
+    assert!(matches!(e, CompareError::Registration { .. }), "{e}");
+}
+
+#[test]
+fn an_isotropic_symmetric_part_uses_the_image_path_unchanged() {
+    use abtf_inspect::inspect::angular::{PhiProfiles, estimate_rotation};
+    let dir = tempfile::tempdir().unwrap();
+    let profile = quick();
+    let reg = CompareOptions::from_profile(&profile).register;
+    let kind = symmetric::Kind::Isotropic;
+    let (golden, parts) = symmetric::golden(dir.path(), "iso", kind, reg.clone());
+    let sample = dir.path().join("iso-turned.abtf");
+    symmetric::write_part(
+        &sample,
+        &symmetric::table(),
+        Rigid::new(0.6, -0.4, 1.7),
+        200,
+        kind,
+    );
+    // No angular estimate: the response carries no rotation.
+    let g = PhiProfiles::of_abtf(&AbtfReader::open(&parts[0]).unwrap())
+        .unwrap()
+        .unwrap();
+    let s = PhiProfiles::of_abtf(&AbtfReader::open(&sample).unwrap())
+        .unwrap()
+        .unwrap();
+    let e = estimate_rotation(&g, &s, reg.max_rotation_deg, None);
+    eprintln!("isotropic: {e:?}");
+    assert!(e.is_err(), "isotropic: {e:?}");
+    // The same outcome as the image path alone.
+    let run = |register, name: &str| {
+        let mut opts = CompareOptions::from_profile(&profile);
+        opts.register = register;
+        compare(&golden, &sample, &profile, &dir.path().join(name), &opts)
+            .map(|r| r.registration)
+            .map_err(|e| e.to_string())
+    };
+    let with = run(reg.clone(), "with");
+    let without = run(image_only(reg.clone()), "without");
+    eprintln!("isotropic: {with:?}");
+    match (&with, &without) {
+        (Ok(a), Ok(b)) => {
+            assert_eq!(a.golden_from_sample, b.golden_from_sample);
+            assert_eq!(
+                a.rotation_source,
+                abtf_inspect::inspect::RotationSource::Image
+            );
+            assert!(a.angular.is_none());
+        }
+        (Err(a), Err(b)) => assert_eq!(a, b),
+        _ => panic!("with {with:?}, image only {without:?}"),
+    }
+}

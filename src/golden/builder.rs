@@ -51,7 +51,7 @@ use crate::inspect::deviation::SpreadModel;
 use crate::inspect::planes::{
     AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
 };
-use crate::inspect::{RegistrationResult, Rigid, register, warp_rigid_into};
+use crate::inspect::{RegistrationResult, Rigid, register_with_angular, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
 use rayon::prelude::*;
 use std::fs::File;
@@ -577,6 +577,10 @@ pub(crate) fn run(
             img
         }
     };
+    let angular = match prior {
+        Some(g) => crate::inspect::angular::Reference::of_golden(g),
+        None => crate::inspect::angular::Reference::of_abtf(&inputs[0].reader),
+    };
     let placements: Vec<Placement> = inputs
         .par_iter()
         .enumerate()
@@ -595,12 +599,17 @@ pub(crate) fn run(
                 let (img, bad) = registration_image_checked_with(&part.reader, kind)?;
                 let nonfinite = nonfinite_pixels(&part.reader, &bad)?;
                 note_image();
-                let r = register(&reference, &img, &opts.register).map_err(|source| {
-                    GoldenError::Register {
-                        path: part.path.clone(),
-                        reference: frame_path.clone(),
-                        source,
-                    }
+                // The rotation from the angular response where the image
+                // cannot pin it (`inspect::angular`).
+                let r = register_with_angular(&reference, &img, &opts.register, |hint| {
+                    angular
+                        .estimate(&part.reader, opts.register.max_rotation_deg, hint)
+                        .ok()
+                })
+                .map_err(|source| GoldenError::Register {
+                    path: part.path.clone(),
+                    reference: frame_path.clone(),
+                    source,
                 })?;
                 // The part lit from its own azimuth φ − ψ is what the
                 // reference shows at φ.

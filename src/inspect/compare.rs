@@ -48,7 +48,7 @@ use super::planes::{
 use super::select::auto_select;
 use super::verdict::{self, RuleOutcome, Verdict};
 use super::warp::WarpMap;
-use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register};
+use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register_with_angular};
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
 use crate::golden::{GoldenError, GoldenModel};
 use crate::image_buf::ImageF32;
@@ -316,14 +316,24 @@ pub fn compare(
         return Err(CompareError::Cancelled);
     }
     let t = Instant::now();
-    let registration =
-        register(golden.registration_image(), &sample_reg, &opts.register).map_err(|source| {
-            CompareError::Registration {
-                sample: sample.to_path_buf(),
-                golden: golden_dir.to_path_buf(),
-                source,
-            }
-        })?;
+    // Where the image cannot pin the rotation, the φ-shift of the angular
+    // response can (`inspect::angular`).
+    let angular = super::angular::Reference::of_golden(&golden);
+    let registration = register_with_angular(
+        golden.registration_image(),
+        &sample_reg,
+        &opts.register,
+        |hint| {
+            angular
+                .estimate(&reader, opts.register.max_rotation_deg, hint)
+                .ok()
+        },
+    )
+    .map_err(|source| CompareError::Registration {
+        sample: sample.to_path_buf(),
+        golden: golden_dir.to_path_buf(),
+        source,
+    })?;
     drop(sample_reg);
     timings.register_s = t.elapsed().as_secs_f64();
     let gfs = registration.golden_from_sample;

@@ -6,11 +6,12 @@
 //! placement error `golden_from_sample` to a small fraction of a pixel, then
 //! warp every plane of the sample into the golden frame.
 
+pub mod angular;
 pub mod register;
 
 pub use register::{
-    RegisterError, RegisterOptions, RegistrationResult, Representation, Rigid, register,
-    warp_rigid, warp_rigid_into,
+    RegisterError, RegisterOptions, RegistrationResult, Representation, Rigid, RotationSource,
+    register, register_with_angular, warp_rigid, warp_rigid_into,
 };
 
 pub mod compare;

@@ -67,6 +67,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::image_buf::ImageF32;
+use crate::inspect::angular::AngularEstimate;
 pub use crate::profile::Resample;
 use crate::resample::ResampleError;
 
@@ -258,6 +259,27 @@ pub struct RegisterOptions {
     /// brushed streaks (32 px along, 3 px across) 0.017, perfect stripes
     /// 2.5e-5 (2 % noise) to 1e-4 (5 % noise).
     pub min_conditioning: f64,
+    /// Below this [`RegistrationResult::rotation_conditioning`] the image
+    /// does not pin the rotation, and [`register_with_angular`] asks the
+    /// angular response (`inspect::angular`) instead.
+    #[serde(default = "default_min_rotation_conditioning")]
+    pub min_rotation_conditioning: f64,
+    /// Smallest normalized correlation (the larger of plain and trimmed)
+    /// accepted when the rotation comes from a confident angular estimate:
+    /// the images then only have to fix the shift, and part-to-part
+    /// micro-texture that the golden does not share lowers the correlation
+    /// of a good part; an unrelated part has no confident angular estimate
+    /// in the first place (its response does not match).
+    #[serde(default = "default_min_ncc_angular")]
+    pub min_ncc_angular: f64,
+}
+
+fn default_min_rotation_conditioning() -> f64 {
+    RegisterOptions::default().min_rotation_conditioning
+}
+
+fn default_min_ncc_angular() -> f64 {
+    RegisterOptions::default().min_ncc_angular
 }
 
 impl Default for RegisterOptions {
@@ -272,6 +294,8 @@ impl Default for RegisterOptions {
             representation: Representation::Intensity,
             robust: true,
             min_conditioning: 1e-3,
+            min_rotation_conditioning: 0.05,
+            min_ncc_angular: 0.3,
         }
     }
 }
@@ -328,6 +352,20 @@ impl RegisterOptions {
                 "must be finite and >= 0",
             );
         }
+        if !(self.min_rotation_conditioning.is_finite() && self.min_rotation_conditioning >= 0.0) {
+            return bad(
+                "min_rotation_conditioning",
+                self.min_rotation_conditioning,
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.min_ncc_angular.is_finite() && (-1.0..=1.0).contains(&self.min_ncc_angular)) {
+            return bad(
+                "min_ncc_angular",
+                self.min_ncc_angular,
+                "must lie in [-1, 1]",
+            );
+        }
         Ok(())
     }
 }
@@ -354,8 +392,45 @@ pub struct RegistrationResult {
     /// Fraction of golden pixels that see a valid sample pixel after alignment.
     pub overlap_fraction: f64,
     /// Conditioning of the final Hessian (see
-    /// [`RegisterOptions::min_conditioning`]).
+    /// [`RegisterOptions::min_conditioning`]; of the shift alone when the
+    /// rotation was fixed from the angular response).
     pub conditioning: f64,
+    /// How well the image pins the rotation: the rotation's information
+    /// left once the shift is solved (Schur complement of the cross
+    /// Hessian, rotation as displacement at the RMS radius) over the mean
+    /// information per shift axis. About 1 for texture shared in every
+    /// direction, near 0 for a rotationally symmetric design under texture
+    /// that differs from part to part.
+    #[serde(default)]
+    pub rotation_conditioning: f64,
+    /// Where the rotation came from.
+    #[serde(default)]
+    pub rotation_source: RotationSource,
+    /// The angular estimate, when one was made ([`register_with_angular`]
+    /// makes it only where the image's rotation is in doubt).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angular: Option<AngularEstimate>,
+}
+
+/// The source of [`RegistrationResult`]'s rotation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RotationSource {
+    /// Image registration (rotation, shift together).
+    #[default]
+    Image,
+    /// The φ-shift of the angular response; the shift from the image at that
+    /// rotation.
+    Angular,
+}
+
+impl RotationSource {
+    pub fn name(self) -> &'static str {
+        match self {
+            RotationSource::Image => "image",
+            RotationSource::Angular => "angular",
+        }
+    }
 }
 
 /// Why a sample could not be registered to a golden image.
@@ -452,6 +527,35 @@ pub fn register(
     sample: &ImageF32,
     opts: &RegisterOptions,
 ) -> Result<RegistrationResult, RegisterError> {
+    register_impl(golden, sample, opts, None)
+}
+
+/// [`register`] with the rotation fixed at `rotation_deg`: only the shift is
+/// searched and refined, and acceptance is on
+/// [`RegisterOptions::min_ncc_angular`]. For a rotation known from elsewhere
+/// (the angular response, [`register_with_angular`]).
+pub fn register_at_rotation(
+    golden: &ImageF32,
+    sample: &ImageF32,
+    opts: &RegisterOptions,
+    rotation_deg: f64,
+) -> Result<RegistrationResult, RegisterError> {
+    if !rotation_deg.is_finite() {
+        return Err(RegisterError::BadOption {
+            name: "rotation_deg",
+            value: rotation_deg,
+            why: "must be finite",
+        });
+    }
+    register_impl(golden, sample, opts, Some(rotation_deg))
+}
+
+fn register_impl(
+    golden: &ImageF32,
+    sample: &ImageF32,
+    opts: &RegisterOptions,
+    fixed_rotation: Option<f64>,
+) -> Result<RegistrationResult, RegisterError> {
     opts.validate()?;
     check_buffer("golden", golden)?;
     check_buffer("sample", sample)?;
@@ -508,7 +612,8 @@ pub fn register(
     // Coarse search, then refine the best few maxima at the top level.
     let top_scale = (1u64 << top) as f64;
     let top_samp = Sampler::new(&sp[top]);
-    let candidates = coarse_search(&gp[top], &top_samp, top_scale, c_full, opts);
+    let candidates = coarse_search(&gp[top], &top_samp, top_scale, c_full, opts, fixed_rotation);
+    let fix = fixed_rotation.is_some();
     if candidates.is_empty() {
         return Err(RegisterError::SmallOverlap {
             fraction: 0.0,
@@ -533,6 +638,7 @@ pub fn register(
             &mut sfg,
             robust_coarse,
             opts.max_iterations,
+            fix,
             &mut scratch,
         ) {
             Ok(out) => {
@@ -554,8 +660,13 @@ pub fn register(
             Err(it) => iterations += it,
         }
     }
+    let min_ncc = if fix {
+        opts.min_ncc_angular
+    } else {
+        opts.min_ncc
+    };
     let Some((_, mut sfg)) = best else {
-        return Err(low_or_diverged(best_search_ncc, opts.min_ncc, top));
+        return Err(low_or_diverged(best_search_ncc, min_ncc, top));
     };
 
     // Down the pyramid with Huber weights; at the finest level the estimate
@@ -577,9 +688,10 @@ pub fn register(
                 &mut sfg,
                 phase,
                 opts.max_iterations,
+                fix,
                 &mut scratch,
             )
-            .map_err(|_| low_or_diverged(best_search_ncc, opts.min_ncc, l))?;
+            .map_err(|_| low_or_diverged(best_search_ncc, min_ncc, l))?;
             iterations += out.iterations;
         }
     }
@@ -597,17 +709,20 @@ pub fn register(
             &mut sfg,
             phase,
             opts.max_iterations,
+            fix,
             &mut scratch,
         )
-        .map_err(|_| low_or_diverged(best_search_ncc, opts.min_ncc, 0))?;
+        .map_err(|_| low_or_diverged(best_search_ncc, min_ncc, 0))?;
         iterations += out.iterations;
     }
-    let conditioning = if levels == 1 {
+    let cond = if levels == 1 {
         cross_conditioning(&top_setup, &top_samp, &sfg, &scratch.weight)
     } else {
         let setup = LkSetup::new(&gp[0], 1.0, c_full);
         cross_conditioning(&setup, &Sampler::new(&sp[0]), &sfg, &scratch.weight)
     };
+    // With the rotation fixed only the shift has to be pinned.
+    let conditioning = if fix { cond.shift } else { cond.full };
 
     // Judge on the plain intensities at full resolution.
     let golden_from_sample = sfg.inverse();
@@ -630,10 +745,10 @@ pub fn register(
     } else {
         ncc.max(trimmed)
     };
-    if accept.is_nan() || accept < opts.min_ncc {
+    if accept.is_nan() || accept < min_ncc {
         return Err(RegisterError::LowCorrelation {
             ncc: if accept.is_finite() { accept } else { 0.0 },
-            min_ncc: opts.min_ncc,
+            min_ncc,
         });
     }
     // Degenerate first: a texture along one direction slides anywhere
@@ -674,7 +789,91 @@ pub fn register(
         iterations,
         overlap_fraction,
         conditioning,
+        rotation_conditioning: cond.rotation,
+        rotation_source: RotationSource::Image,
+        angular: None,
     })
+}
+
+/// Two rotations agree when they differ by at most this many standard errors
+/// of the angular estimate, and never less than [`AGREE_MIN_DEG`].
+pub const AGREE_SIGMAS: f64 = 3.0;
+pub const AGREE_MIN_DEG: f64 = 0.1;
+
+/// [`register`], with the rotation taken from the angular response where
+/// the image cannot be trusted with it.
+///
+/// The image registration runs first. Its rotation is in doubt when its
+/// [`RegistrationResult::rotation_conditioning`] is below
+/// [`RegisterOptions::min_rotation_conditioning`] (a rotationally symmetric
+/// design under texture the parts do not share), or when it failed in a way
+/// a wrong rotation causes (low correlation, degenerate, diverged, out of
+/// bounds). Only then is `angular(hint)` asked (hint: the image's rotation,
+/// when it has one; `inspect::angular::estimate_rotation` takes it to pick
+/// among ambiguous maxima). With a confident estimate:
+///
+/// - if the image's rotation agrees with it (within [`AGREE_SIGMAS`]
+///   standard errors, at least [`AGREE_MIN_DEG`]), the image result is kept;
+/// - otherwise the rotation is fixed at the estimate and the shift is
+///   searched and refined from the image ([`register_at_rotation`],
+///   accepted at [`RegisterOptions::min_ncc_angular`]);
+///   [`RegistrationResult::rotation_source`] says
+///   [`RotationSource::Angular`]. Should that fail too, the image's own
+///   result (or error) stands.
+///
+/// Without a confident estimate the image's result or error is returned
+/// unchanged (with the estimate attached when one was made), so a wrong part
+/// still fails on its correlation.
+pub fn register_with_angular<F>(
+    golden: &ImageF32,
+    sample: &ImageF32,
+    opts: &RegisterOptions,
+    angular: F,
+) -> Result<RegistrationResult, RegisterError>
+where
+    F: FnOnce(Option<f64>) -> Option<AngularEstimate>,
+{
+    let image = register(golden, sample, opts);
+    let in_doubt = match &image {
+        Ok(r) => !(r.rotation_conditioning >= opts.min_rotation_conditioning),
+        Err(
+            RegisterError::LowCorrelation { .. }
+            | RegisterError::Degenerate { .. }
+            | RegisterError::Diverged { .. }
+            | RegisterError::OutOfBounds { .. },
+        ) => true,
+        Err(_) => false,
+    };
+    if !in_doubt {
+        return image;
+    }
+    let hint = image
+        .as_ref()
+        .ok()
+        .map(|r| r.golden_from_sample.rotation_deg);
+    let Some(est) = angular(hint) else {
+        return image;
+    };
+    let attach = |mut r: RegistrationResult| {
+        r.angular = Some(est);
+        r
+    };
+    if !est.confident {
+        return image.map(attach);
+    }
+    if let Ok(r) = &image {
+        let tol = (AGREE_SIGMAS * est.std_deg).max(AGREE_MIN_DEG);
+        if (r.golden_from_sample.rotation_deg - est.rotation_deg).abs() <= tol {
+            return Ok(attach(r.clone()));
+        }
+    }
+    match register_at_rotation(golden, sample, opts, est.rotation_deg) {
+        Ok(mut r) => {
+            r.rotation_source = RotationSource::Angular;
+            Ok(attach(r))
+        }
+        Err(_) => image.map(attach),
+    }
 }
 
 /// The error for a search that lost its way: low correlation when even the
@@ -1268,17 +1467,20 @@ fn coarse_search(
     scale: f64,
     c_full: [f64; 2],
     opts: &RegisterOptions,
+    fixed_rotation: Option<f64>,
 ) -> Vec<(f64, Rigid)> {
     // Rotation step: the farthest pixel moves by 0.5 top-level px.
     let r_top = 0.5 * ((tmpl.w as f64 - 1.0).hypot(tmpl.h as f64 - 1.0)).max(1.0);
     let step = (0.5 / r_top).to_degrees();
-    let nr = if opts.max_rotation_deg > 0.0 {
+    let nr = if opts.max_rotation_deg > 0.0 && fixed_rotation.is_none() {
         (2.0 * opts.max_rotation_deg / step).ceil() as usize + 1
     } else {
         1
     };
     let rot_at = |i: usize| {
-        if nr == 1 {
+        if let Some(r) = fixed_rotation {
+            r
+        } else if nr == 1 {
             0.0
         } else {
             -opts.max_rotation_deg + 2.0 * opts.max_rotation_deg * i as f64 / (nr - 1) as f64
@@ -1457,6 +1659,7 @@ fn lk_refine(
     sfg: &mut Rigid,
     robust: Robust,
     max_iter: u32,
+    fix_rotation: bool,
     sc: &mut Scratch,
 ) -> Result<LkOut, u32> {
     let t = setup.tmpl;
@@ -1560,6 +1763,14 @@ fn lk_refine(
         h[1][0] = h[0][1];
         h[2][0] = h[0][2];
         h[2][1] = h[1][2];
+        if fix_rotation {
+            // Shift only: the rotation row and column become the identity.
+            let d00 = h[0][0].abs().max(1.0);
+            h[0] = [d00, 0.0, 0.0];
+            h[1][0] = 0.0;
+            h[2][0] = 0.0;
+            g[0] = 0.0;
+        }
         let Some(d) = solve3(&h, &g) else {
             return Err(it);
         };
@@ -1585,7 +1796,12 @@ fn lk_refine(
 /// stripes it would still look well conditioned); golden and sample noise are
 /// independent, so in the cross Hessian only texture both share survives.
 /// `weight` are the robust weights of the last iteration at this level.
-fn cross_conditioning(setup: &LkSetup<'_>, samp: &Sampler<'_>, sfg: &Rigid, weight: &[f32]) -> f64 {
+fn cross_conditioning(
+    setup: &LkSetup<'_>,
+    samp: &Sampler<'_>,
+    sfg: &Rigid,
+    weight: &[f32],
+) -> Conditioning {
     let t = setup.tmpl;
     let (w, h) = (t.w, t.h);
     let map = LevelMap::new(sfg, setup.c_full, setup.scale);
@@ -1623,7 +1839,54 @@ fn cross_conditioning(setup: &LkSetup<'_>, samp: &Sampler<'_>, sfg: &Rigid, weig
             }
         }
     }
-    conditioning(&hx, setup.r_rms)
+    Conditioning {
+        full: conditioning(&hx, setup.r_rms),
+        rotation: rotation_conditioning(&hx, setup.r_rms),
+        shift: shift_conditioning(&hx),
+    }
+}
+
+/// The conditioning measures of one cross Hessian.
+struct Conditioning {
+    /// λ_min / λ_max of all three parameters ([`conditioning`]).
+    full: f64,
+    /// [`rotation_conditioning`].
+    rotation: f64,
+    /// λ_min / λ_max of the shift block.
+    shift: f64,
+}
+
+/// The rotation's information once the shift is solved for, h_RR −
+/// h_Rt h_tt⁻¹ h_tR (rotation scaled to displacement at the RMS radius),
+/// over the mean information per shift axis, trace(h_tt)/2; clamped to
+/// [0, ∞), 0 when the shift block is singular.
+fn rotation_conditioning(h: &[[f64; 3]; 3], r_rms: f64) -> f64 {
+    let s = 1.0 / r_rms.max(1e-9);
+    let hrr = h[0][0] * s * s;
+    let hrt = [h[0][1] * s, h[0][2] * s];
+    let (a, b, d) = (h[1][1], h[1][2], h[2][2]);
+    let det = a * d - b * b;
+    let tr = a + d;
+    if !(det > 0.0 && tr > 0.0 && det.is_finite()) {
+        return 0.0;
+    }
+    // hrt · [[d, −b], [−b, a]] / det · hrt
+    let q = (hrt[0] * (d * hrt[0] - b * hrt[1]) + hrt[1] * (a * hrt[1] - b * hrt[0])) / det;
+    let r = (hrr - q) / (0.5 * tr);
+    if r.is_finite() { r.max(0.0) } else { 0.0 }
+}
+
+/// λ_min / λ_max of the 2×2 shift block of the Hessian.
+fn shift_conditioning(h: &[[f64; 3]; 3]) -> f64 {
+    let (a, b, d) = (h[1][1], h[1][2], h[2][2]);
+    let mean = 0.5 * (a + d);
+    let rad = (0.25 * (a - d) * (a - d) + b * b).sqrt();
+    let (lo, hi) = (mean - rad, mean + rad);
+    if hi > 0.0 && hi.is_finite() {
+        (lo / hi).max(0.0)
+    } else {
+        0.0
+    }
 }
 
 /// Solve the symmetric 3×3 system h·x = g (Gaussian elimination with partial
