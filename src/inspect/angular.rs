@@ -18,13 +18,19 @@
 //!
 //! # Method
 //!
-//! 1. **Profiles** ([`PhiProfiles`]): per situation the median over pixels of
-//!    the plane (channel mean, finite values only). The median is a
-//!    statistic of the *set* of pixel values: where the part lies in the
-//!    view (shift, rotation) does not change it, texture that differs from
-//!    part to part changes it only through its statistics, and a defect over
-//!    a few percent of the view moves it by at most that quantile (a bright
-//!    scratch would dominate a mean).
+//! 1. **Profiles** ([`PhiProfiles`]): per situation the mean over pixels of
+//!    the plane (channel mean, finite values only) with the brightest and
+//!    darkest [`TRIM`] of the pixels cut. A statistic of the *set* of pixel
+//!    values: where the part lies in the view (shift, rotation) does not
+//!    change it, texture that differs from part to part changes it only
+//!    through its statistics, and a small defect falls into the cut tails (a
+//!    bright scratch would dominate a plain mean). Not the median: the
+//!    golden mean averages several parts and resampling smooths them, which
+//!    narrows the distribution of values and moves the median of a skewed
+//!    one (a highlight) by an amount that depends on φ; a mean is linear and
+//!    does not move (measured on the symmetric brushed part: per-ring errors
+//!    of 0.5-3.5° with the median against a golden mean, 0.3° between two
+//!    single parts).
 //! 2. **Per θ ring**, the profile is divided by its mean (a gain per ring,
 //!    LED drift and exposure, drops out) and fitted with a Fourier series
 //!    of K = ⌊(n − 1)/2⌋ harmonics by least squares (n φ steps, at most
@@ -82,8 +88,12 @@ pub const MIN_ANISOTROPY: f64 = 0.03;
 /// Smallest fraction of the sample profiles' AC energy the shifted golden
 /// profiles explain for a confident estimate.
 pub const MIN_FIT: f64 = 0.8;
-/// Largest standard error of a confident estimate, degrees.
-pub const MAX_STD_DEG: f64 = 0.3;
+/// Largest standard error of a confident estimate, degrees. Generous on
+/// purpose: the estimate is only asked where the image's rotation is in
+/// doubt, and there it was measured 1-3° off; on the symmetric brushed
+/// test part the standard errors are 0.4-1.4° (pessimistic: the errors
+/// were 0.004-0.24°).
+pub const MAX_STD_DEG: f64 = 1.5;
 /// Model error floor per ring, degrees (see the module docs, step 5).
 pub const MODEL_FLOOR_DEG: f64 = 0.05;
 /// Step of the coarse search, degrees.
@@ -103,7 +113,7 @@ const REFINE_REACH_DEG: f64 = 2.0;
 /// weight.
 const SIGMA_FLOOR: f64 = 1e-3;
 
-/// Per θ ring the φ-profile of the plane medians, φ-major like the grid:
+/// Per θ ring the φ-profile of the plane trimmed means, φ-major like the grid:
 /// `values[iphi * n_theta + itheta]` (NaN where a plane has no valid pixel).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PhiProfiles {
@@ -201,7 +211,7 @@ impl PhiProfiles {
                             px.push(m as f32);
                         }
                     }
-                    Ok(median(px))
+                    Ok(trimmed_mean(px, TRIM))
                 },
             )
             .collect::<Result<Vec<f64>, E>>()?;
@@ -311,18 +321,28 @@ fn harmonics(n: usize) -> usize {
     (n / 4).max(2).min((n - 1) / 2).min(MAX_HARMONIC)
 }
 
-/// Median of finite values (mean of the two middle ones); NaN when empty.
-fn median(v: &mut [f32]) -> f64 {
+/// Fraction of the pixels cut at either end of a plane's values before
+/// averaging ([`PhiProfiles`]).
+pub const TRIM: f64 = 0.02;
+
+/// Mean of the values between the `trim` and 1 − `trim` quantiles; NaN
+/// when empty.
+fn trimmed_mean(v: &mut [f32], trim: f64) -> f64 {
     let n = v.len();
     if n == 0 {
         return f64::NAN;
     }
-    let (_, &mut hi, _) = v.select_nth_unstable_by(n / 2, f32::total_cmp);
-    if n % 2 == 1 {
-        return f64::from(hi);
-    }
-    let lo = v[..n / 2].iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    0.5 * (f64::from(lo) + f64::from(hi))
+    let cut = ((n as f64 * trim) as usize).min((n - 1) / 2);
+    let mid = if cut > 0 {
+        v.select_nth_unstable_by(cut, f32::total_cmp);
+        let rest = &mut v[cut..];
+        let keep = rest.len() - cut;
+        rest.select_nth_unstable_by(keep - 1, f32::total_cmp);
+        &rest[..keep]
+    } else {
+        &v[..]
+    };
+    mid.iter().map(|&x| f64::from(x)).sum::<f64>() / mid.len() as f64
 }
 
 /// The rotation that aligns the sample's φ-profiles with the golden's

@@ -272,6 +272,20 @@ pub struct RegisterOptions {
     /// in the first place (its response does not match).
     #[serde(default = "default_min_ncc_angular")]
     pub min_ncc_angular: f64,
+    /// Below this correlation (the larger of plain and trimmed) the image's
+    /// rotation is in doubt whatever its conditioning: most of the image
+    /// is then texture the parts do not share, and chance alignments of it
+    /// pick the rotation. Measured on a symmetric ring under per-part
+    /// brushing: plain 0.55, trimmed 0.79, rotation conditioning 0.18 at a
+    /// rotation 7.6° off; matching parts with shared texture score
+    /// 0.998-1.0, a bright defect on 1.6 % of the image 0.86 plain, a
+    /// coating fault over a quarter of it 0.99 trimmed.
+    #[serde(default = "default_min_ncc_trusted")]
+    pub min_ncc_trusted: f64,
+}
+
+fn default_min_ncc_trusted() -> f64 {
+    RegisterOptions::default().min_ncc_trusted
 }
 
 fn default_min_rotation_conditioning() -> f64 {
@@ -296,6 +310,7 @@ impl Default for RegisterOptions {
             min_conditioning: 1e-3,
             min_rotation_conditioning: 0.05,
             min_ncc_angular: 0.3,
+            min_ncc_trusted: 0.9,
         }
     }
 }
@@ -795,10 +810,12 @@ fn register_impl(
     })
 }
 
-/// Two rotations agree when they differ by at most this many standard errors
-/// of the angular estimate, and never less than [`AGREE_MIN_DEG`].
-pub const AGREE_SIGMAS: f64 = 3.0;
-pub const AGREE_MIN_DEG: f64 = 0.1;
+/// The image's and the angular rotation agree when they differ by at most
+/// this, degrees. Not scaled by the angular standard error: where this is
+/// asked the image's rotation is in doubt, and the angular errors measured
+/// (0.004-0.24°) lie well below their standard errors (0.4-1.4°), so a
+/// tolerance of a standard error kept image rotations 0.6° off.
+pub const AGREE_DEG: f64 = 0.1;
 
 /// [`register`], with the rotation taken from the angular response where
 /// the image cannot be trusted with it.
@@ -806,14 +823,16 @@ pub const AGREE_MIN_DEG: f64 = 0.1;
 /// The image registration runs first. Its rotation is in doubt when its
 /// [`RegistrationResult::rotation_conditioning`] is below
 /// [`RegisterOptions::min_rotation_conditioning`] (a rotationally symmetric
-/// design under texture the parts do not share), or when it failed in a way
+/// design), when its correlation is below
+/// [`RegisterOptions::min_ncc_trusted`] (texture the parts do not share),
+/// or when it failed in a way
 /// a wrong rotation causes (low correlation, degenerate, diverged, out of
 /// bounds). Only then is `angular(hint)` asked (hint: the image's rotation,
 /// when it has one; `inspect::angular::estimate_rotation` takes it to pick
 /// among ambiguous maxima). With a confident estimate:
 ///
-/// - if the image's rotation agrees with it (within [`AGREE_SIGMAS`]
-///   standard errors, at least [`AGREE_MIN_DEG`]), the image result is kept;
+/// - if the image's rotation agrees with it (within [`AGREE_DEG`]), the
+///   image result is kept;
 /// - otherwise the rotation is fixed at the estimate and the shift is
 ///   searched and refined from the image ([`register_at_rotation`],
 ///   accepted at [`RegisterOptions::min_ncc_angular`]);
@@ -835,7 +854,15 @@ where
 {
     let image = register(golden, sample, opts);
     let in_doubt = match &image {
-        Ok(r) => !(r.rotation_conditioning >= opts.min_rotation_conditioning),
+        Ok(r) => {
+            let ncc = if r.trimmed_ncc.is_nan() {
+                r.ncc
+            } else {
+                r.ncc.max(r.trimmed_ncc)
+            };
+            !(r.rotation_conditioning >= opts.min_rotation_conditioning
+                && ncc >= opts.min_ncc_trusted)
+        }
         Err(
             RegisterError::LowCorrelation { .. }
             | RegisterError::Degenerate { .. }
@@ -862,8 +889,7 @@ where
         return image.map(attach);
     }
     if let Ok(r) = &image {
-        let tol = (AGREE_SIGMAS * est.std_deg).max(AGREE_MIN_DEG);
-        if (r.golden_from_sample.rotation_deg - est.rotation_deg).abs() <= tol {
+        if (r.golden_from_sample.rotation_deg - est.rotation_deg).abs() <= AGREE_DEG {
             return Ok(attach(r.clone()));
         }
     }
