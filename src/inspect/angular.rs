@@ -388,7 +388,7 @@ pub fn estimate_rotation(
         return Err(Unavailable::NoRings);
     }
     let anisotropy = (rings.iter().map(|r| r.n_g).sum::<f64>() / rings.len() as f64).sqrt();
-    if !(anisotropy >= MIN_ANISOTROPY) {
+    if anisotropy.is_nan() || anisotropy < MIN_ANISOTROPY {
         return Err(Unavailable::Isotropic {
             anisotropy: if anisotropy.is_finite() {
                 anisotropy
@@ -599,7 +599,7 @@ impl FourierBasis {
                     s -= l[a * m + k] * l[b * m + k];
                 }
                 if a == b {
-                    if !(s > 1e-9 * n as f64) {
+                    if s.is_nan() || s <= 1e-9 * n as f64 {
                         return None;
                     }
                     l[a * m + a] = s.sqrt();
@@ -715,7 +715,7 @@ impl Ring {
         let mut psi = start;
         for _ in 0..30 {
             let (_, d1, d2) = self.corr(psi);
-            if !(d2 < 0.0) {
+            if d2.is_nan() || d2 >= 0.0 {
                 // Not concave here: a gradient step towards the maximum.
                 let (c0, _, _) = self.corr(psi);
                 let step = 0.25 * reach * d1.signum();
