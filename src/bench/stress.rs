@@ -532,7 +532,8 @@ fn golden_options() -> GoldenOptions {
 
 /// Keys of summary.json that are null by design: the profile's source file
 /// (a shipped profile has none) and the coarse-to-fine summary (off).
-const NULLABLE: [&str; 6] = [
+const NULLABLE: [&str; 7] = [
+    "summary.registration.angular",
     "summary.profile.source",
     "summary.situations.coarse",
     "summary.golden.noise_fit",

@@ -1464,7 +1464,8 @@ pub(crate) fn run(
     }
     if all.values > 0 {
         let frac = all.nonpositive as f64 / all.values as f64;
-        if frac > CLIPPED_BLACK_WARN && info.noise_fit.is_none() {
+        let fitted = info.noise_fit.as_ref().is_some_and(|f| f.method == "fit");
+        if frac > CLIPPED_BLACK_WARN && !fitted {
             warnings.push(clipped_black_warning(frac));
         }
     }
