@@ -334,7 +334,11 @@ fn run(cli: Cli) -> Result<Outcome> {
             })
         }
         Command::Eval(args) => {
-            abtf_inspect::eval::run(&args)?;
+            if args.unseen_rig {
+                abtf_inspect::eval::unseen::run(&args)?;
+            } else {
+                abtf_inspect::eval::run(&args)?;
+            }
             Ok(Outcome::Ok)
         }
         Command::Bench(args) => {
@@ -463,6 +467,7 @@ fn scan(
                 "seed": seed,
                 "material": profile.sim.material,
                 "material_seed": sim.material_seed(),
+                "part_variation": sim.part_variation(),
                 "placement": {
                     "dx_px": placement.dx_px,
                     "dy_px": placement.dy_px,

@@ -73,6 +73,7 @@ mod defaults {
     pub const LED_DRIFT: f64 = 0.03;
     pub const NOISE: bool = true;
     pub const IRRADIANCE: f64 = 0.5;
+    pub const PART_VARIATION: f64 = 1.0;
     pub const THRESHOLD_HIGH: f64 = 6.0;
     pub const THRESHOLD_LOW: f64 = 3.0;
     pub const MIN_DEFECT_AREA_MM2: f64 = 0.02;
@@ -337,6 +338,11 @@ pub struct SimSettings {
     /// such that a white diffuse surface at normal incidence reads about this
     /// fraction of full scale at `exposure_s`).
     pub irradiance: f64,
+    /// How much the micro-texture differs from part to part (brushing,
+    /// orange peel, thread irregularity, albedo), as a multiplier of the
+    /// virtual rig's realistic variation; 0 makes all parts of one product
+    /// identical down to the pixel (`rig::sim` material docs).
+    pub part_variation: f64,
 }
 
 /// Inspection settings (`[inspection]`); their use is documented in
@@ -679,6 +685,8 @@ struct RawSim {
     noise: Option<bool>,
     #[serde(skip_serializing_if = "Option::is_none")]
     irradiance: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    part_variation: Option<f64>,
 }
 
 #[derive(Debug, Default, Serialize, Deserialize)]
@@ -1092,6 +1100,12 @@ impl Check<'_> {
                 "sim.irradiance",
                 raw.irradiance.unwrap_or(defaults::IRRADIANCE),
             )?,
+            part_variation: self.number(
+                "sim.part_variation",
+                raw.part_variation.unwrap_or(defaults::PART_VARIATION),
+                |x| (0.0..=4.0).contains(&x),
+                "must be a multiplier in [0, 4] (1 = realistic, 0 = identical parts)",
+            )?,
         })
     }
 
@@ -1382,6 +1396,7 @@ impl Profile {
                 led_drift: Some(s.led_drift),
                 noise: Some(s.noise),
                 irradiance: Some(s.irradiance),
+                part_variation: Some(s.part_variation),
             },
             inspection: RawInspection {
                 threshold_high: Some(i.threshold_high),
@@ -1851,6 +1866,11 @@ mm_per_px = 0.05
             &with_line("material", "material = \"turned-metal\"\nled_drift = -0.1"),
             "sim.led_drift",
         );
+        let msg = invalid_key(
+            &with_line("material", "material = \"turned-metal\"\npart_variation = -1.0"),
+            "sim.part_variation",
+        );
+        assert!(msg.contains("[0, 4]"), "{msg}");
 
         let msg = invalid_key(
             &with_line("threshold_low", "threshold_low = 7.0"),

@@ -298,3 +298,91 @@ fn a_folder_that_holds_other_files_is_refused() {
     assert!(err.contains("no earlier eval results"), "{err}");
     assert!(dir.path().join("notes.txt").is_file(), "nothing removed");
 }
+
+/// `eval --unseen-rig --quick` on one variant × one material, through the
+/// real binary (which runs itself for build, golden and compare): it writes
+/// unseen.md, unseen.csv and unseen.json with a row per method for the
+/// cell, and every test part was either judged or carries the error the
+/// command line gave.
+fn unseen_quick() -> (tempfile::TempDir, PathBuf, Output) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("unseen");
+    let output = bin()
+        .args(["eval", "--unseen-rig", "--quick", "--seed", "3"])
+        .args(["--variants", "nearfield-srgb8", "--materials", MATERIAL])
+        .args(["--classes", "scratch,stain", "--out"])
+        .arg(&out)
+        .env("ABTF_INSPECT_BIN", env!("CARGO_BIN_EXE_abtf-inspect"))
+        .output()
+        .expect("run abtf-inspect eval --unseen-rig");
+    (dir, out, output)
+}
+
+fn unseen_parts(out: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("unseen.json")).expect("unseen.json");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("unseen.json parses");
+    assert_eq!(json["variants"].as_array().map(Vec::len), Some(1));
+    assert_eq!(json["cells"].as_array().map(Vec::len), Some(1));
+    json["parts"].as_array().expect("parts").clone()
+}
+
+#[test]
+fn unseen_rig_quick_runs_the_command_line_and_records_every_part() {
+    let (_dir, out, output) = unseen_quick();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "eval --unseen-rig failed: {stderr}");
+    let md = std::fs::read_to_string(out.join("unseen.md")).expect("unseen.md");
+    assert!(md.contains("nearfield-srgb8") && md.contains(MATERIAL), "{md}");
+    let csv = std::fs::read_to_string(out.join("unseen.csv")).expect("unseen.csv");
+    let header = csv.lines().next().unwrap_or("");
+    assert!(header.starts_with("variant,method,material"), "{header}");
+    for m in ["multi-light", "top-light", "mean-image"] {
+        assert!(
+            csv.lines()
+                .any(|l| l.starts_with(&format!("nearfield-srgb8,{m},{MATERIAL},all,all,"))),
+            "no {m} row in unseen.csv:\n{csv}"
+        );
+    }
+    // Quick: strong scratch and stain, 1 good part.
+    let parts = unseen_parts(&out);
+    assert_eq!(parts.len(), 3, "{parts:?}");
+    for p in &parts {
+        let judged = p["verdict"].is_string();
+        let error = p["error"].as_str().unwrap_or("");
+        assert!(
+            judged != !error.is_empty(),
+            "part {}: verdict {} and error {error:?}",
+            p["id"],
+            p["verdict"]
+        );
+        if !judged {
+            // The command line's own message, not ours.
+            assert!(error.contains("exited 2"), "part {}: {error}", p["id"]);
+        }
+    }
+    assert!(!out.join("work").exists(), "work/ is removed without --keep-scans");
+}
+
+// Ignored until `build` of a capture folder without `--profile` gives an
+// ABTF that `golden` and `compare` accept: today `golden` exits 2 with
+// "… names no profile; pass --profile" for every part (the fix is issue 14
+// item 1, being made on another branch). Then every part must be judged.
+#[test]
+#[ignore = "golden exits 2 with \"names no profile; pass --profile\" until capture-folder ABTFs carry their profile"]
+fn unseen_rig_quick_judges_every_part_without_a_profile() {
+    let (_dir, out, output) = unseen_quick();
+    assert!(
+        output.status.success(),
+        "eval --unseen-rig failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    for p in unseen_parts(&out) {
+        assert!(
+            p["error"].is_null(),
+            "part {}: {}",
+            p["id"],
+            p["error"]
+        );
+        assert!(p["verdict"].is_string(), "part {}", p["id"]);
+    }
+}

@@ -33,6 +33,8 @@ pub mod maps;
 pub mod metrics;
 pub mod plan;
 pub mod table;
+pub mod unseen;
+pub mod variants;
 
 use crate::abtf::{AbtfError, AbtfReader};
 use crate::build::{BuildError, BuildOptions, build_abtf};
@@ -553,9 +555,10 @@ fn prepare_out_dir(out: &Path) -> Result<(), EvalError> {
     match std::fs::read_dir(out) {
         Ok(mut entries) => {
             let empty = entries.next().is_none();
-            if !empty && !out.join("summary.md").is_file() {
+            let earlier = out.join("summary.md").is_file() || out.join("unseen.md").is_file();
+            if !empty && !earlier {
                 return Err(EvalError::Config(format!(
-                    "{}: exists and holds no earlier eval results (summary.md); give an empty or new folder",
+                    "{}: exists and holds no earlier eval results (summary.md, unseen.md); give an empty or new folder",
                     out.display()
                 )));
             }
@@ -826,6 +829,14 @@ pub struct EvalArgs {
     /// (the inspection's default is 0.5).
     #[arg(long)]
     pub min_ncc: Option<f64>,
+    /// Benchmark on rig variants unlike every shipped profile, through
+    /// capture folders and the command line only, with no profile
+    /// (`docs/eval.md`, "Unseen rigs"); writes OUT/unseen.md, .csv, .json.
+    #[arg(long)]
+    pub unseen_rig: bool,
+    /// With --unseen-rig: the variants, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',', requires = "unseen_rig")]
+    pub variants: Option<Vec<String>>,
 }
 
 impl EvalArgs {

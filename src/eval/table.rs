@@ -306,6 +306,32 @@ fn csv_err(path: &Path) -> impl Fn(csv::Error) -> EvalError + '_ {
     }
 }
 
+/// One `metrics.csv` row, in [`METRICS_HEADER`] order.
+pub(crate) fn metrics_record(r: &MetricsRow) -> Vec<String> {
+    vec![
+        r.method.name().to_string(),
+        r.material.clone(),
+        r.class.clone(),
+        r.severity.clone(),
+        r.defective_parts.to_string(),
+        r.good_parts.to_string(),
+        r.errors.to_string(),
+        opt(r.image_auroc),
+        opt(r.pixel_auroc),
+        opt(r.pro),
+        r.found.to_string(),
+        opt(r.recall),
+        opt(r.reject_rate),
+        opt(r.false_defects_per_defective_part),
+        opt(r.false_defects_per_good_part),
+        opt(r.false_reject_rate),
+        r.truth_regions.to_string(),
+        r.positive_px.to_string(),
+        r.negative_px.to_string(),
+        PRO_MAX_FPR.to_string(),
+    ]
+}
+
 /// Write `metrics.csv`, `parts.csv` and `summary.md` into the report's folder.
 pub(crate) fn write_outputs(report: &EvalReport) -> Result<(), EvalError> {
     let dir = &report.out_dir;
@@ -314,29 +340,7 @@ pub(crate) fn write_outputs(report: &EvalReport) -> Result<(), EvalError> {
     let mut w = csv::Writer::from_path(&path).map_err(&err)?;
     w.write_record(METRICS_HEADER).map_err(&err)?;
     for r in &report.metrics {
-        w.write_record([
-            r.method.name().to_string(),
-            r.material.clone(),
-            r.class.clone(),
-            r.severity.clone(),
-            r.defective_parts.to_string(),
-            r.good_parts.to_string(),
-            r.errors.to_string(),
-            opt(r.image_auroc),
-            opt(r.pixel_auroc),
-            opt(r.pro),
-            r.found.to_string(),
-            opt(r.recall),
-            opt(r.reject_rate),
-            opt(r.false_defects_per_defective_part),
-            opt(r.false_defects_per_good_part),
-            opt(r.false_reject_rate),
-            r.truth_regions.to_string(),
-            r.positive_px.to_string(),
-            r.negative_px.to_string(),
-            PRO_MAX_FPR.to_string(),
-        ])
-        .map_err(&err)?;
+        w.write_record(metrics_record(r)).map_err(&err)?;
     }
     w.flush().map_err(|e| EvalError::Io {
         path: path.clone(),

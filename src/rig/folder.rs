@@ -74,6 +74,42 @@ pub struct CaptureToml {
     pub part_id: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transfer: Option<Transfer>,
+    /// The sensor, as far as the rig declares it ([`DeclaredSensor`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bit_depth: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub black_level: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub white_level: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub full_well_e: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub read_noise_e: Option<f64>,
+}
+
+/// The sensor keys of `capture.toml`, every one optional: the sensor's bit
+/// depth, its black and white level in the files' code values, its full
+/// well and read noise in electrons.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct DeclaredSensor {
+    pub bit_depth: Option<u32>,
+    pub black_level: Option<f64>,
+    pub white_level: Option<f64>,
+    pub full_well_e: Option<f64>,
+    pub read_noise_e: Option<f64>,
+}
+
+impl CaptureToml {
+    /// The sensor keys.
+    pub fn sensor(&self) -> DeclaredSensor {
+        DeclaredSensor {
+            bit_depth: self.bit_depth,
+            black_level: self.black_level,
+            white_level: self.white_level,
+            full_well_e: self.full_well_e,
+            read_noise_e: self.read_noise_e,
+        }
+    }
 }
 
 /// A capture folder opened and validated; frames are decoded on demand.
@@ -88,6 +124,8 @@ pub struct FolderRig {
     files: Vec<PathBuf>,
     /// The `transfer` of capture.toml; `None` = per bit depth.
     transfer: Option<Transfer>,
+    /// The sensor keys of capture.toml.
+    sensor: DeclaredSensor,
 }
 
 /// One row of capture.csv or one light of the .lp file, before the images
@@ -218,6 +256,7 @@ impl FolderRig {
             frames,
             files,
             transfer: toml.transfer,
+            sensor: toml.sensor(),
         })
     }
 
@@ -233,6 +272,11 @@ impl FolderRig {
     /// The resolved image path of every frame.
     pub fn files(&self) -> &[PathBuf] {
         &self.files
+    }
+
+    /// The sensor keys of capture.toml (all `None` when it declares none).
+    pub fn declared_sensor(&self) -> DeclaredSensor {
+        self.sensor
     }
 
     /// The `transfer` key of capture.toml, if set.
@@ -587,6 +631,36 @@ fn read_capture_toml(path: &Path) -> Result<CaptureToml, RigError> {
     if let Some(r) = t.roi_px {
         if r[2] == 0 || r[3] == 0 {
             return Err(invalid(path, format!("roi_px = {r:?} has zero size")));
+        }
+    }
+    if let Some(b) = t.bit_depth {
+        if !(1..=32).contains(&b) {
+            return Err(invalid(path, format!("bit_depth = {b} must be in 1..=32")));
+        }
+    }
+    for (key, v) in [("black_level", t.black_level), ("white_level", t.white_level)] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(path, format!("{key} = {v} must be >= 0")));
+            }
+        }
+    }
+    if let (Some(b), Some(w)) = (t.black_level, t.white_level) {
+        if w <= b {
+            return Err(invalid(
+                path,
+                format!("white_level = {w} must be above black_level = {b}"),
+            ));
+        }
+    }
+    if let Some(v) = t.full_well_e {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(invalid(path, format!("full_well_e = {v} must be > 0")));
+        }
+    }
+    if let Some(v) = t.read_noise_e {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(invalid(path, format!("read_noise_e = {v} must be >= 0")));
         }
     }
     Ok(t)
@@ -1224,6 +1298,7 @@ pub(crate) fn capture_toml_text(
         mm_per_px: Some(geometry.mm_per_px),
         part_id: Some(geometry.part_id.clone()),
         transfer,
+        ..CaptureToml::default()
     };
     toml::to_string(&t).map_err(|e| invalid(toml_path, e.to_string()))
 }

@@ -9,6 +9,28 @@
 //! the profile's mm/px) with a floor in pixels where a pattern would
 //! otherwise fall under the camera's resolution.
 //!
+//! # Design and micro-texture
+//!
+//! Real parts of one product share their *design* (print, pigment clouds,
+//! dye, the layout of features) but not their *micro-texture*: every part is
+//! brushed, sprayed or woven on its own. So a material here has two seeds.
+//! The material seed (per product, [`MaterialCtx::seed`]) draws the design;
+//! the part seed ([`MaterialCtx::part_seed`]) draws the micro-texture,
+//! scaled by `sim.part_variation` ([`MaterialCtx::variation`]; 0 makes
+//! every part of a product identical down to the pixel). At variation 1:
+//!
+//! | material | per part |
+//! |---|---|
+//! | every material | albedo × (1 ± 2 %) overall and a ±2 % field over 6 mm |
+//! | brushed steel | brushing direction ±0.3°, phase along the brushing ±0.5 mm, 25 % of the groove pattern (RMS) its own |
+//! | coated plastic | 30 % of the orange peel and of the stipple its own, gloss ±3 % |
+//! | woven textile | threads meander by ±6 % of the pitch (wavelength 3 pitches), yarn tone ±2 % per thread |
+//! | embossed leather | 30 % of the fine bumps its own |
+//! | turned metal | 30 % of the tool chatter and fine texture its own |
+//!
+//! A share w of a pattern is mixed as √(1 − w²)·design + w·part, so the
+//! RMS slope of the surface does not change with the variation.
+//!
 //! Conventions: part points are in part pixels (x right, y **down**, like
 //! the image); vector quantities (height gradient, tangent direction) are in
 //! the part frame with y **up**, like the camera frame.
@@ -96,7 +118,12 @@ pub(crate) struct MaterialSample {
 /// What a material needs besides the point.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct MaterialCtx {
+    /// The product's seed: the design.
     pub seed: u64,
+    /// The part's seed: its micro-texture.
+    pub part_seed: u64,
+    /// Multiplier of the micro-texture's variation (`sim.part_variation`).
+    pub variation: f64,
     pub px_per_mm: f64,
     /// Part centre in part pixels (y down): the turning axis.
     pub centre: [f64; 2],
@@ -111,7 +138,48 @@ impl MaterialCtx {
     fn sub(&self, k: u64) -> u64 {
         mix64(self.seed ^ k.wrapping_mul(0xA076_1D64_78BD_642F))
     }
+
+    /// A stream of the part seed (salted, so it shares none with the
+    /// design's streams nor with the rig's own part-seed streams).
+    fn part_sub(&self, k: u64) -> u64 {
+        mix64(self.part_seed ^ MICRO_SALT ^ k.wrapping_mul(0xE703_7ED1_A0B4_28DB))
+    }
+
+    /// A per-part value uniform in [−1, 1].
+    fn part_sym(&self, k: u64) -> f64 {
+        2.0 * unit(self.part_sub(k)) - 1.0
+    }
+
+    /// The share of a pattern that is the part's own: `w0` at variation 1,
+    /// at most 1.
+    fn own_share(&self, w0: f64) -> f64 {
+        (w0 * self.variation).clamp(0.0, 1.0)
+    }
+
+    /// The design value `design` with a share `w` replaced by the part's
+    /// own `part` (equal RMS for independent patterns of equal RMS).
+    fn blend(w: f64, design: f64, part: f64) -> f64 {
+        if w <= 0.0 {
+            design
+        } else {
+            (1.0 - w * w).max(0.0).sqrt() * design + w * part
+        }
+    }
+
+    /// The part's albedo factor at (x, y): ±2 % overall and a ±2 % field
+    /// over 6 mm (at variation 1).
+    fn albedo_variation(&self, x: f64, y: f64) -> f64 {
+        if self.variation <= 0.0 {
+            return 1.0;
+        }
+        let field = Fbm::iso(self.px(6.0, 40.0), 2).eval(self.part_sub(0xA1), x, y);
+        // The field's RMS is about 0.3: scale it to about 2 %.
+        1.0 + self.variation * (0.02 * self.part_sym(0xA0) + 0.067 * field)
+    }
 }
+
+/// Salt of the micro-texture streams of the part seed.
+const MICRO_SALT: u64 = 0x6d69_6372_6f74_6578;
 
 /// Luminance of linear RGB (Rec. 709 weights): the mono sensor's albedo.
 pub(crate) fn luminance(rgb: [f64; 3]) -> f64 {
@@ -123,13 +191,16 @@ impl Material {
     pub(crate) fn sample(self, ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
         // y up for everything directional.
         let (px, py) = (x, -y);
-        match self {
+        let mut s = match self {
             Material::BrushedSteel => brushed_steel(ctx, px, py),
             Material::CoatedPlastic => coated_plastic(ctx, px, py),
             Material::WovenTextile => woven_textile(ctx, px, py),
             Material::EmbossedLeather => embossed_leather(ctx, px, py),
             Material::TurnedMetal => turned_metal(ctx, x - ctx.centre[0], ctx.centre[1] - y),
-        }
+        };
+        let k = ctx.albedo_variation(px, py);
+        s.albedo = scale3(s.albedo, k);
+        s
     }
 }
 
@@ -139,13 +210,28 @@ fn scale3(c: [f64; 3], k: f64) -> [f64; 3] {
 
 /// Brushed along +u with a slow wander of the brushing direction. The
 /// brushing grooves tilt the normal across the brushing, so the roughness
-/// across (αb) is several times the roughness along (αt).
+/// across (αb) is several times the roughness along (αt). Per part: the
+/// brushing is turned by a fraction of a degree about the part centre and
+/// shifted along itself, and a share of the grooves is the part's own.
 fn brushed_steel(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
     let wander = 0.04 * Fbm::iso(ctx.px(8.0, 60.0), 2).eval(ctx.sub(1), x, y);
-    let tau = wander;
-    let (s, c) = tau.sin_cos();
-    let along = x * c + y * s;
-    let across = -x * s + y * c;
+    let v = ctx.variation;
+    let jitter = v * 0.3f64.to_radians() * ctx.part_sym(0xB0);
+    let phase = v * ctx.px(0.5, 5.0) * ctx.part_sym(0xB1);
+    // The part's turn is about the part centre (y up), so that it does not
+    // move the pattern far from the centre.
+    let (bx, by) = if jitter != 0.0 {
+        let (sj, cj) = jitter.sin_cos();
+        let (cx, cy) = (ctx.centre[0], -ctx.centre[1]);
+        let (rx, ry) = (x - cx, y - cy);
+        (cx + rx * cj - ry * sj, cy + rx * sj + ry * cj)
+    } else {
+        (x, y)
+    };
+    let (s, c) = wander.sin_cos();
+    let along = bx * c + by * s + phase;
+    let across = -bx * s + by * c;
+    let tau = wander + jitter;
     // Streaks: noise 40× longer along the brushing than across; amplitude
     // proportional to the wavelength keeps the slope of each octave alike.
     let lam = ctx.px(0.4, 6.0);
@@ -155,7 +241,14 @@ fn brushed_steel(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
         gain: 0.5,
         stretch: 40.0,
     };
-    let height = 0.12 * lam * streaks.eval(ctx.sub(2), along, across);
+    let w = ctx.own_share(0.25);
+    let design = streaks.eval(ctx.sub(2), along, across);
+    let own = if w > 0.0 {
+        streaks.eval(ctx.part_sub(0xB2), along, across)
+    } else {
+        0.0
+    };
+    let height = 0.12 * lam * MaterialCtx::blend(w, design, own);
     let blotch = Fbm::iso(ctx.px(3.0, 20.0), 3).eval(ctx.sub(3), x, y);
     let rough_var = Fbm {
         wavelength_px: ctx.px(1.0, 8.0),
@@ -175,12 +268,26 @@ fn brushed_steel(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
 }
 
 /// Textured paint: pigment texture in the albedo, orange peel and a fine
-/// stipple in the height, an isotropic clear coat.
+/// stipple in the height, an isotropic clear coat. Per part: a share of the
+/// peel and the stipple (each part is sprayed on its own) and the gloss.
 fn coated_plastic(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
     let peel_l = ctx.px(1.6, 16.0);
     let stip_l = ctx.px(0.3, 3.0);
+    let w = ctx.own_share(0.3);
     let peel = Fbm::iso(peel_l, 3).eval(ctx.sub(1), x, y);
     let stipple = Fbm::iso(stip_l, 2).eval(ctx.sub(2), x, y);
+    let (peel, stipple) = if w > 0.0 {
+        (
+            MaterialCtx::blend(w, peel, Fbm::iso(peel_l, 3).eval(ctx.part_sub(0xC1), x, y)),
+            MaterialCtx::blend(
+                w,
+                stipple,
+                Fbm::iso(stip_l, 2).eval(ctx.part_sub(0xC2), x, y),
+            ),
+        )
+    } else {
+        (peel, stipple)
+    };
     let height = 0.05 * peel_l * peel + 0.06 * stip_l * stipple;
     let cloud = Fbm::iso(ctx.px(2.5, 20.0), 3).eval(ctx.sub(3), x, y);
     let speck = Fbm::iso(ctx.px(0.25, 3.0), 2).eval(ctx.sub(4), x, y);
@@ -193,7 +300,7 @@ fn coated_plastic(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
         base[1] * (k + 0.05 * speck),
         base[2] * (k + 0.1 * speck),
     ];
-    let alpha = 0.11 * (1.0 + 0.4 * gloss);
+    let alpha = 0.11 * (1.0 + 0.4 * gloss) * (1.0 + 0.03 * ctx.variation * ctx.part_sym(0xC3));
     MaterialSample {
         height_px: height,
         albedo,
@@ -210,6 +317,18 @@ fn coated_plastic(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
 fn woven_textile(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
     use std::f64::consts::PI;
     let p = ctx.px(0.5, 6.0);
+    // Per part: the threads meander (a smooth displacement of the weave,
+    // RMS about 6 % of the pitch at variation 1, over about 3 pitches).
+    let (x, y) = if ctx.variation > 0.0 {
+        let amp = ctx.variation * 0.2 * p;
+        let meander = Fbm::iso(3.0 * p, 2);
+        (
+            x + amp * meander.eval(ctx.part_sub(0xD0), x, y),
+            y + amp * meander.eval(ctx.part_sub(0xD1), x, y),
+        )
+    } else {
+        (x, y)
+    };
     let fi = (x / p).floor();
     let fj = (y / p).floor();
     let fx = x / p - fi - 0.5;
@@ -254,7 +373,9 @@ fn woven_textile(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
             hash3(ctx.sub(4), j as u64, 1),
         )
     };
-    let yarn = 1.0 + 0.16 * (unit(thread_hash) - 0.5);
+    // Yarn tone per thread: the design's, and ±2 % the part's own.
+    let own_yarn = 2.0 * unit(mix64(thread_hash ^ ctx.part_sub(0xD2))) - 1.0;
+    let yarn = 1.0 + 0.16 * (unit(thread_hash) - 0.5) + 0.02 * ctx.variation * own_yarn;
     let dye = Fbm::iso(ctx.px(3.0, 24.0), 2).eval(ctx.sub(5), x, y);
     // Thread edges are darker: the fibres there face away and shade each other.
     let k = yarn * (1.0 + 0.2 * dye) * (0.72 + 0.28 * prof);
@@ -274,7 +395,17 @@ fn embossed_leather(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
     let cell = ctx.px(0.8, 7.0);
     let (f1, f2) = worley(ctx.sub(1), x / cell, y / cell);
     let plateau = smoothstep(0.0, 0.3, f2 - f1);
+    let w = ctx.own_share(0.3);
     let bumps = Fbm::iso(cell * 0.5, 2).eval(ctx.sub(2), x, y);
+    let bumps = if w > 0.0 {
+        MaterialCtx::blend(
+            w,
+            bumps,
+            Fbm::iso(cell * 0.5, 2).eval(ctx.part_sub(0xE0), x, y),
+        )
+    } else {
+        bumps
+    };
     let a = 0.05 * cell;
     let height = a * (0.75 * plateau + 0.25 * (1.0 - f1).max(0.0)) + 0.02 * cell * bumps;
     let tone = Fbm::iso(ctx.px(4.0, 30.0), 3).eval(ctx.sub(3), x, y);
@@ -299,11 +430,18 @@ fn turned_metal(ctx: &MaterialCtx, x: f64, y: f64) -> MaterialSample {
     let rho = (x * x + y * y).sqrt();
     let tangent = y.atan2(x) + PI / 2.0;
     let pitch = ctx.px(0.3, 6.0);
-    let chatter = Fbm::iso(ctx.px(3.0, 24.0), 2).eval(ctx.sub(1), x, y);
+    let w = ctx.own_share(0.3);
+    let chatter_f = Fbm::iso(ctx.px(3.0, 24.0), 2);
+    let fine_f = Fbm::iso(ctx.px(0.3, 4.0), 2);
+    let mut chatter = chatter_f.eval(ctx.sub(1), x, y);
+    let mut fine = fine_f.eval(ctx.sub(2), x, y);
+    if w > 0.0 {
+        chatter = MaterialCtx::blend(w, chatter, chatter_f.eval(ctx.part_sub(0xF0), x, y));
+        fine = MaterialCtx::blend(w, fine, fine_f.eval(ctx.part_sub(0xF1), x, y));
+    }
     let phase = TAU * rho / pitch + 1.5 * chatter;
     // Slope amplitude 0.06: A·2π/pitch.
     let amp = 0.06 * pitch / TAU;
-    let fine = Fbm::iso(ctx.px(0.3, 4.0), 2).eval(ctx.sub(2), x, y);
     let height = amp * phase.sin() + 0.02 * pitch * fine;
     let blotch = Fbm::iso(ctx.px(3.0, 20.0), 3).eval(ctx.sub(3), x, y);
     MaterialSample {
@@ -448,6 +586,8 @@ mod tests {
     fn ctx() -> MaterialCtx {
         MaterialCtx {
             seed: 42,
+            part_seed: 7,
+            variation: 1.0,
             px_per_mm: 20.0,
             centre: [127.5, 127.5],
         }

@@ -43,11 +43,12 @@
 //!
 //! # Seeds
 //!
-//! The *material* texture depends only on the profile (its
+//! The material's *design* depends only on the profile (its
 //! [`material_seed_for`] the profile name), so all parts scanned with one
-//! profile are the same product and good parts look alike; the part seed
-//! draws placement, drift, noise and the position/outline of defects left
-//! to chance. Every random value is a function of (seed, frame, row), so a
+//! profile are the same product; the part seed draws the part's own
+//! micro-texture (brushing, orange peel, thread irregularity, albedo; as
+//! much as `sim.part_variation` says, module `material`), placement, drift,
+//! noise and the position/outline of defects left to chance. Every random value is a function of (seed, frame, row), so a
 //! frame does not depend on the order or the threads that load frames.
 //!
 //! # Performance
@@ -211,6 +212,8 @@ pub struct SimRig {
     material: Material,
     material_seed: u64,
     seed: u64,
+    /// `sim.part_variation`: how much the micro-texture is the part's own.
+    part_variation: f64,
     placement: Placement,
     /// Largest placement shift the material lattice was built for.
     grid_shift_px: f64,
@@ -328,6 +331,7 @@ impl SimRig {
         nonneg("sim.placement_shift_px", sim.placement_shift_px)?;
         nonneg("sim.placement_rotation_deg", sim.placement_rotation_deg)?;
         nonneg("sim.led_drift", sim.led_drift)?;
+        nonneg("sim.part_variation", sim.part_variation)?;
         if rig.led_theta_deg.is_empty() || rig.rotary_deg.is_empty() {
             return Err(invalid(
                 profile,
@@ -442,13 +446,14 @@ impl SimRig {
         let material_seed = material_seed_for(&profile.name);
         let mono = acq.channels == 1;
         let grid_shift_px = grid_shift(&geometry, sim.placement_shift_px);
-        let grid = Arc::new(build_grid(
-            &geometry,
+        let texture = Texture {
             material,
             material_seed,
-            grid_shift_px,
+            part_seed: seed,
+            variation: sim.part_variation,
             mono,
-        ));
+        };
+        let grid = Arc::new(build_grid(&geometry, &texture, grid_shift_px));
         let rotary_rad: Vec<f64> = rig.rotary_deg.iter().map(|r| r.to_radians()).collect();
         Ok(SimRig {
             frames,
@@ -456,6 +461,7 @@ impl SimRig {
             material,
             material_seed,
             seed,
+            part_variation: sim.part_variation,
             placement,
             grid_shift_px,
             defects,
@@ -489,13 +495,7 @@ impl SimRig {
         );
         if shift > self.grid_shift_px {
             self.grid_shift_px = shift;
-            self.grid = Arc::new(build_grid(
-                &self.geometry,
-                self.material,
-                self.material_seed,
-                shift,
-                self.mono,
-            ));
+            self.grid = Arc::new(build_grid(&self.geometry, &self.texture(), shift));
         }
         self.placement = placement;
         self.clear_cache();
@@ -519,13 +519,26 @@ impl SimRig {
         self.material_seed = material_seed;
         self.grid = Arc::new(build_grid(
             &self.geometry,
-            self.material,
-            material_seed,
+            &self.texture(),
             self.grid_shift_px,
-            self.mono,
         ));
         self.clear_cache();
         self
+    }
+
+    fn texture(&self) -> Texture {
+        Texture {
+            material: self.material,
+            material_seed: self.material_seed,
+            part_seed: self.seed,
+            variation: self.part_variation,
+            mono: self.mono,
+        }
+    }
+
+    /// `sim.part_variation` this part was made with.
+    pub fn part_variation(&self) -> f64 {
+        self.part_variation
     }
 
     fn clear_cache(&mut self) {
@@ -889,16 +902,22 @@ fn grid_shift(g: &CaptureGeometry, shift_px: f64) -> f64 {
     }
 }
 
+/// What the material lattice of a part is made of.
+#[derive(Debug, Clone, Copy)]
+struct Texture {
+    material: Material,
+    /// The product's design.
+    material_seed: u64,
+    /// The part's own micro-texture, as much as `variation` says.
+    part_seed: u64,
+    variation: f64,
+    mono: bool,
+}
+
 /// The material lattice covering every part point the camera can see at
 /// any turntable angle with a placement shift up to `shift_px` (and the
 /// interpolation and supersampling neighbourhoods).
-fn build_grid(
-    g: &CaptureGeometry,
-    material: Material,
-    material_seed: u64,
-    shift_px: f64,
-    mono: bool,
-) -> MaterialGrid {
+fn build_grid(g: &CaptureGeometry, texture: &Texture, shift_px: f64) -> MaterialGrid {
     let c = g.rotation_center_px;
     let [w, h] = g.camera_px.map(f64::from);
     let corner = [
@@ -916,14 +935,16 @@ fn build_grid(
     let origin = [(pc[0] - ext).floor() as i64, (pc[1] - ext).floor() as i64];
     let size = (2.0 * ext).ceil() as usize + 3;
     let ctx = MaterialCtx {
-        seed: material_seed,
+        seed: texture.material_seed,
+        part_seed: texture.part_seed,
+        variation: texture.variation,
         px_per_mm: 1.0 / g.mm_per_px,
         centre: [
             0.5 * (f64::from(g.roi_px[2]) - 1.0),
             0.5 * (f64::from(g.roi_px[3]) - 1.0),
         ],
     };
-    MaterialGrid::build(material, &ctx, origin, size, size, mono)
+    MaterialGrid::build(texture.material, &ctx, origin, size, size, texture.mono)
 }
 
 impl FrameSource for SimRig {

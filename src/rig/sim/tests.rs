@@ -125,7 +125,7 @@ fn frames_are_deterministic_whatever_the_order_and_threads() {
 }
 
 #[test]
-fn seeds_vary_placement_and_noise_but_not_the_material() {
+fn seeds_vary_placement_and_noise_but_not_the_design() {
     let p = profile("embossed-leather");
     let a = rig(&p, 1, &[]);
     let b = rig(&p, 2, &[]);
@@ -144,10 +144,11 @@ fn seeds_vary_placement_and_noise_but_not_the_material() {
     let a = a.with_placement(fixed);
     let b = b.with_placement(fixed);
     assert!(frame(&a, 1, 0) != frame(&b, 1, 0), "noise should differ");
-    // Noise and drift off: the same part, exactly.
+    // Noise, drift and part variation off: the same part, exactly.
     let mut q = p.clone();
     q.sim.noise = false;
     q.sim.led_drift = 0.0;
+    q.sim.part_variation = 0.0;
     let a = rig(&q, 1, &[]).with_placement(fixed);
     let b = rig(&q, 2, &[]).with_placement(fixed);
     assert!(
@@ -576,4 +577,91 @@ fn golden_parts_lie_evenly_across_the_placement_tolerance() {
         (laid.dx_px, laid.dy_px, laid.rotation_deg),
         (drawn.dx_px, drawn.dy_px, -3.0)
     );
+}
+
+/// Mean |a − b| / mean |a| over the first channel.
+fn relative_difference(a: &ImageF32, b: &ImageF32) -> f64 {
+    let d: f64 = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| f64::from((x - y).abs()))
+        .sum();
+    let m: f64 = a.data.iter().map(|x| f64::from(x.abs())).sum();
+    d / m.max(1e-12)
+}
+
+/// Pearson correlation of two images (all channels).
+fn correlation(a: &ImageF32, b: &ImageF32) -> f64 {
+    let n = a.data.len() as f64;
+    let ma = a.data.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+    let mb = b.data.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.data.iter().zip(&b.data) {
+        let (x, y) = (f64::from(x) - ma, f64::from(y) - mb);
+        sab += x * y;
+        saa += x * x;
+        sbb += y * y;
+    }
+    sab / (saa * sbb).sqrt().max(1e-300)
+}
+
+/// Per-part micro-texture: a part seed gives the same part every time, two
+/// part seeds give two parts of one design that differ (a little) in every
+/// material, and `part_variation = 0` gives identical parts.
+#[test]
+fn parts_of_one_design_differ_by_their_micro_texture() {
+    for m in Material::NAMES {
+        let p = clean(m);
+        assert_eq!(p.sim.part_variation, 1.0, "the shipped default is on");
+        // Oblique and near-zenith situations.
+        for situation in [(1, 1), (2, 0)] {
+            let a = rig(&p, 1, &[]).render_ideal_plane(situation);
+            let a_again = rig(&p, 1, &[]).render_ideal_plane(situation);
+            assert!(a == a_again, "{m}: part 1 is not deterministic");
+            let b = rig(&p, 2, &[]).render_ideal_plane(situation);
+            let other = rig(&p, 1, &[])
+                .with_material_seed(12345)
+                .render_ideal_plane(situation);
+            let d_part = relative_difference(&a, &b);
+            let d_design = relative_difference(&a, &other);
+            let c_part = correlation(&a, &b);
+            assert!(
+                d_part > 1e-3,
+                "{m} {situation:?}: two parts are (nearly) identical: {d_part}"
+            );
+            // One design: the parts are more alike than two products (the
+            // weave's geometry is every design's, so there the margin is small).
+            assert!(
+                c_part > 0.5 && d_part < d_design,
+                "{m} {situation:?}: parts differ like designs: corr {c_part:.3}, \
+                 part diff {d_part:.4}, design diff {d_design:.4}"
+            );
+        }
+        let mut q = p.clone();
+        q.sim.part_variation = 0.0;
+        let a = rig(&q, 1, &[]).render_ideal_plane((1, 1));
+        let b = rig(&q, 2, &[]).render_ideal_plane((1, 1));
+        assert!(a == b, "{m}: part_variation 0 should give identical parts");
+    }
+}
+
+/// More variation, more difference; a camera frame is as deterministic with
+/// it as without.
+#[test]
+fn part_variation_scales_the_difference() {
+    let mut p = clean("coated-plastic");
+    let diff = |p: &Profile| {
+        relative_difference(
+            &rig(p, 1, &[]).render_ideal_plane((1, 1)),
+            &rig(p, 2, &[]).render_ideal_plane((1, 1)),
+        )
+    };
+    p.sim.part_variation = 0.5;
+    let half = diff(&p);
+    p.sim.part_variation = 2.0;
+    let double = diff(&p);
+    assert!(double > 1.5 * half, "variation 0.5: {half}, 2: {double}");
+    let noisy = profile("woven-textile");
+    assert!(frame(&rig(&noisy, 5, &[]), 2, 1) == frame(&rig(&noisy, 5, &[]), 2, 1));
 }
