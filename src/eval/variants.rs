@@ -561,8 +561,13 @@ mod tests {
     #[test]
     fn variants_differ_from_every_shipped_profile() {
         for v in variants() {
-            for name in ["default", "quick", "line-512", "example-command-rig"] {
-                let p = Profile::builtin(name).expect("shipped profile");
+            let shipped = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/profiles"))
+                .expect("profiles/")
+                .map(|e| e.expect("profiles/ entry").path())
+                .filter(|p| p.extension().is_some_and(|x| x == "toml"));
+            for path in shipped {
+                let name = path.display();
+                let p = Profile::resolve(&path.to_string_lossy()).expect("shipped profile");
                 let a = &p.acquisition;
                 let sensor_differs = a.bit_depth != v.sensor.bit_depth
                     || a.full_well_e != v.sensor.full_well_e

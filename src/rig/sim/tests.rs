@@ -591,6 +591,24 @@ fn relative_difference(a: &ImageF32, b: &ImageF32) -> f64 {
     d / m.max(1e-12)
 }
 
+/// Block means of `side` × `side` pixels (first channel).
+fn blocks(a: &ImageF32, side: u32) -> ImageF32 {
+    let (w, h) = (a.width / side, a.height / side);
+    let mut out = ImageF32::new(w, h, 1);
+    for by in 0..h {
+        for bx in 0..w {
+            let mut sum = 0.0f32;
+            for y in 0..side {
+                for x in 0..side {
+                    sum += a.pixel(bx * side + x, by * side + y)[0];
+                }
+            }
+            out.data[(by * w + bx) as usize] = sum / (side * side) as f32;
+        }
+    }
+    out
+}
+
 /// Pearson correlation of two images (all channels).
 fn correlation(a: &ImageF32, b: &ImageF32) -> f64 {
     let n = a.data.len() as f64;
@@ -624,17 +642,23 @@ fn parts_of_one_design_differ_by_their_micro_texture() {
                 .with_material_seed(12345)
                 .render_ideal_plane(situation);
             let d_part = relative_difference(&a, &b);
-            let d_design = relative_difference(&a, &other);
             let c_part = correlation(&a, &b);
             assert!(
                 d_part > 1e-3,
                 "{m} {situation:?}: two parts are (nearly) identical: {d_part}"
             );
-            // One design: the parts are more alike than two products (the
-            // weave's geometry is every design's, so there the margin is small).
+            assert!(c_part > 0.5, "{m} {situation:?}: parts correlate {c_part:.3}");
+            // One design: what survives averaging over the micro-texture's
+            // scale (8 × 8 px blocks) is more alike between two parts than
+            // between two products. (Pixel by pixel it need not be: the
+            // weave's geometry is every design's, and meandering threads
+            // move its edges.)
+            let (ba, bb, bo) = (blocks(&a, 8), blocks(&b, 8), blocks(&other, 8));
+            let d_part = relative_difference(&ba, &bb);
+            let d_design = relative_difference(&ba, &bo);
             assert!(
-                c_part > 0.5 && d_part < d_design,
-                "{m} {situation:?}: parts differ like designs: corr {c_part:.3}, \
+                d_part < d_design,
+                "{m} {situation:?}: parts differ like designs in 8 px blocks: \
                  part diff {d_part:.4}, design diff {d_design:.4}"
             );
         }
