@@ -1867,7 +1867,10 @@ mm_per_px = 0.05
             "sim.led_drift",
         );
         let msg = invalid_key(
-            &with_line("material", "material = \"turned-metal\"\npart_variation = -1.0"),
+            &with_line(
+                "material",
+                "material = \"turned-metal\"\npart_variation = -1.0",
+            ),
             "sim.part_variation",
         );
         assert!(msg.contains("[0, 4]"), "{msg}");

@@ -330,9 +330,15 @@ fn unseen_parts(out: &Path) -> Vec<serde_json::Value> {
 fn unseen_rig_quick_runs_the_command_line_and_records_every_part() {
     let (_dir, out, output) = unseen_quick();
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "eval --unseen-rig failed: {stderr}");
+    assert!(
+        output.status.success(),
+        "eval --unseen-rig failed: {stderr}"
+    );
     let md = std::fs::read_to_string(out.join("unseen.md")).expect("unseen.md");
-    assert!(md.contains("nearfield-srgb8") && md.contains(MATERIAL), "{md}");
+    assert!(
+        md.contains("nearfield-srgb8") && md.contains(MATERIAL),
+        "{md}"
+    );
     let csv = std::fs::read_to_string(out.join("unseen.csv")).expect("unseen.csv");
     let header = csv.lines().next().unwrap_or("");
     assert!(header.starts_with("variant,method,material"), "{header}");
@@ -360,7 +366,10 @@ fn unseen_rig_quick_runs_the_command_line_and_records_every_part() {
             assert!(error.contains("exited 2"), "part {}: {error}", p["id"]);
         }
     }
-    assert!(!out.join("work").exists(), "work/ is removed without --keep-scans");
+    assert!(
+        !out.join("work").exists(),
+        "work/ is removed without --keep-scans"
+    );
 }
 
 // Ignored until `build` of a capture folder without `--profile` gives an
@@ -377,12 +386,7 @@ fn unseen_rig_quick_judges_every_part_without_a_profile() {
         String::from_utf8_lossy(&output.stderr)
     );
     for p in unseen_parts(&out) {
-        assert!(
-            p["error"].is_null(),
-            "part {}: {}",
-            p["id"],
-            p["error"]
-        );
+        assert!(p["error"].is_null(), "part {}: {}", p["id"], p["error"]);
         assert!(p["verdict"].is_string(), "part {}", p["id"]);
     }
 }

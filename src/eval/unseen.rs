@@ -206,7 +206,11 @@ fn run_cli(cfg: &UnseenConfig, args: &[&std::ffi::OsStr]) -> Result<CliRun, Eval
 }
 
 /// `build DIR --out P.abtf`, no profile.
-fn cli_build(cfg: &UnseenConfig, capture: &Path, out: &Path) -> Result<Result<(), String>, EvalError> {
+fn cli_build(
+    cfg: &UnseenConfig,
+    capture: &Path,
+    out: &Path,
+) -> Result<Result<(), String>, EvalError> {
     let r = run_cli(
         cfg,
         &[
@@ -426,7 +430,11 @@ fn run_cell(
         .map(|p| {
             let r = run_part(&ctx, p)?;
             let k = done.fetch_add(1, Ordering::Relaxed) + 1;
-            eprintln!("eval --unseen-rig: [{k:>4}/{total}] {}: {}", v.name, line(&r.0));
+            eprintln!(
+                "eval --unseen-rig: [{k:>4}/{total}] {}: {}",
+                v.name,
+                line(&r.0)
+            );
             Ok(r)
         })
         .collect::<Result<_, EvalError>>()?;
@@ -449,7 +457,10 @@ fn line(r: &PartRecord) -> String {
     } else {
         "REJECTED"
     };
-    format!("{} {what} (max {:.1}, {} det.)", r.id, m.image_score, m.detections)
+    format!(
+        "{} {what} (max {:.1}, {} det.)",
+        r.id, m.image_score, m.detections
+    )
 }
 
 /// What `compare` wrote, read back.
@@ -501,7 +512,11 @@ fn read_compare(dir: &Path, verdict: Verdict, w: u32, h: u32) -> Result<CompareO
         )));
     }
     let inv = 1.0 / scale;
-    let anomaly = a.as_raw().iter().map(|&q| (f64::from(q) * inv) as f32).collect();
+    let anomaly = a
+        .as_raw()
+        .iter()
+        .map(|&q| (f64::from(q) * inv) as f32)
+        .collect();
     let mp = dir.join("mask.png");
     let m = image::open(&mp)
         .map_err(|e| bad(&format!("mask.png: {e}")))?
@@ -509,7 +524,9 @@ fn read_compare(dir: &Path, verdict: Verdict, w: u32, h: u32) -> Result<CompareO
     if m.dimensions() != (w, h) {
         return Err(bad("mask.png is not the golden frame's size"));
     }
-    let mask = GrayImage::from_fn(w, h, |x, y| image::Luma([if m.get_pixel(x, y)[0] >= 128 { 255 } else { 0 }]));
+    let mask = GrayImage::from_fn(w, h, |x, y| {
+        image::Luma([if m.get_pixel(x, y)[0] >= 128 { 255 } else { 0 }])
+    });
     // Detections: the connected regions of the mask (8-connectivity), as
     // `compare` segments them; defects.csv must list as many.
     let detections = metrics::truth_regions(&mask);
@@ -544,7 +561,16 @@ fn run_part(ctx: &CellCtx<'_>, p: &PartPlan) -> Result<(PartRecord, PartPixels),
     let t0 = Instant::now();
     let profile = &ctx.profile;
     let (w, h) = (profile.rig.roi.width, profile.rig.roi.height);
-    let scanned = scan_part(ctx.cfg, ctx.variant, profile, p, None, &ctx.work)?;
+    // Without a golden model there is nothing to compare against: the part
+    // is not scanned (its truth and placement are still the rig's).
+    let scanned = if ctx.golden_error.is_some() {
+        Scanned {
+            abtf: Err(String::new()),
+            rig: SimRig::new(profile, &p.id, p.seed, p.defect.iter().cloned().collect())?,
+        }
+    } else {
+        scan_part(ctx.cfg, ctx.variant, profile, p, None, &ctx.work)?
+    };
     let truth = truth_in_golden(profile, &scanned.rig, ctx.reference)?;
     let regions = metrics::truth_regions(&truth);
     let true_gfs = ctx
@@ -711,8 +737,16 @@ fn markdown(cfg: &UnseenConfig, rep: &UnseenReport) -> String {
         c.golden,
         c.good,
         c.per_cell,
-        cfg.classes.iter().map(|k| k.name()).collect::<Vec<_>>().join(", "),
-        cfg.severities.iter().map(|&x| severity_name(x)).collect::<Vec<_>>().join(", "),
+        cfg.classes
+            .iter()
+            .map(|k| k.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        cfg.severities
+            .iter()
+            .map(|&x| severity_name(x))
+            .collect::<Vec<_>>()
+            .join(", "),
         cfg.bin.display(),
         rep.seconds
     );
@@ -789,9 +823,9 @@ fn markdown(cfg: &UnseenConfig, rep: &UnseenReport) -> String {
         .iter()
         .filter(|(_, r)| r.error.is_some())
         .filter(|(v, r)| {
-            !rep.cells.iter().any(|c| {
-                c.variant == *v && c.material == r.material && c.golden_error.is_some()
-            })
+            !rep.cells
+                .iter()
+                .any(|c| c.variant == *v && c.material == r.material && c.golden_error.is_some())
         })
         .map(|(v, r)| format!("- {v} / {}: {}", r.id, r.error.as_deref().unwrap_or("")))
         .collect();
@@ -816,7 +850,12 @@ fn write_outputs(cfg: &UnseenConfig, rep: &UnseenReport) -> Result<(), EvalError
     let _ = writeln!(csv, "variant,{}", table::METRICS_HEADER.join(","));
     for cell in &rep.cells {
         for r in &cell.rows {
-            let _ = writeln!(csv, "{},{}", cell.variant, table::metrics_record(r).join(","));
+            let _ = writeln!(
+                csv,
+                "{},{}",
+                cell.variant,
+                table::metrics_record(r).join(",")
+            );
         }
     }
     write("unseen.csv", csv.as_bytes())?;
@@ -936,7 +975,11 @@ pub fn config(args: &EvalArgs) -> Result<UnseenConfig, EvalError> {
                 variant(name.trim()).ok_or_else(|| {
                     EvalError::Config(format!(
                         "--variants: unknown variant `{name}` (expected one of {})",
-                        variants().iter().map(|v| v.name).collect::<Vec<_>>().join(", ")
+                        variants()
+                            .iter()
+                            .map(|v| v.name)
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     ))
                 })
             })
@@ -973,7 +1016,11 @@ pub fn run(args: &EvalArgs) -> Result<UnseenReport, EvalError> {
     let cfg = config(args)?;
     eprintln!(
         "eval --unseen-rig: variants {}, materials {}, seed {}, running {}; output in {}",
-        cfg.variants.iter().map(|v| v.name).collect::<Vec<_>>().join(", "),
+        cfg.variants
+            .iter()
+            .map(|v| v.name)
+            .collect::<Vec<_>>()
+            .join(", "),
         cfg.materials.join(", "),
         cfg.seed,
         cfg.bin.display(),

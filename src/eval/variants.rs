@@ -107,7 +107,9 @@ impl SensorVariant {
             Storage::Png16Msb | Storage::Png16Lsb => {
                 let max = self.max_code();
                 let gain = (max - self.black_level) / self.full_well_e;
-                let dn = (self.black_level + electrons * gain).round().clamp(0.0, max);
+                let dn = (self.black_level + electrons * gain)
+                    .round()
+                    .clamp(0.0, max);
                 (dn * self.file_scale()) as u16
             }
         }
@@ -455,7 +457,14 @@ fn record(
     out
 }
 
-fn write_png(path: &Path, w: u32, h: u32, ch: u32, codes: Vec<u16>, eight: bool) -> Result<(), RigError> {
+fn write_png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    ch: u32,
+    codes: Vec<u16>,
+    eight: bool,
+) -> Result<(), RigError> {
     let err = |e: image::ImageError| RigError::Invalid {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -464,11 +473,17 @@ fn write_png(path: &Path, w: u32, h: u32, ch: u32, codes: Vec<u16>, eight: bool)
     match (eight, ch) {
         (true, 1) => {
             let b: Vec<u8> = codes.into_iter().map(|c| c.min(255) as u8).collect();
-            image::GrayImage::from_raw(w, h, b).ok_or_else(size)?.save(path).map_err(err)
+            image::GrayImage::from_raw(w, h, b)
+                .ok_or_else(size)?
+                .save(path)
+                .map_err(err)
         }
         (true, _) => {
             let b: Vec<u8> = codes.into_iter().map(|c| c.min(255) as u8).collect();
-            image::RgbImage::from_raw(w, h, b).ok_or_else(size)?.save(path).map_err(err)
+            image::RgbImage::from_raw(w, h, b)
+                .ok_or_else(size)?
+                .save(path)
+                .map_err(err)
         }
         (false, 1) => image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, codes)
             .ok_or_else(size)?
@@ -501,9 +516,9 @@ pub fn write_capture(variant: &RigVariant, rig: &SimRig, dir: &Path) -> Result<(
         .par_iter()
         .enumerate()
         .map(|(index, f)| {
-            let (led, _) = rig.situation_of(index).ok_or_else(|| {
-                RigError::Other(format!("sim: frame {index} has no situation"))
-            })?;
+            let (led, _) = rig
+                .situation_of(index)
+                .ok_or_else(|| RigError::Other(format!("sim: frame {index} has no situation")))?;
             debug_assert!(led < n_led);
             let exposure = variant.exposure_s(led);
             let img = rig.load(index)?;
@@ -680,15 +695,20 @@ mod tests {
                 assert!(f.frames().iter().all(|fr| fr.exposure_s.is_none()));
                 // 8-bit sRGB: decoded to linear, within [0, 1], not empty.
                 let img = f.load(0).unwrap();
-                let mean = img.data.iter().map(|&x| f64::from(x)).sum::<f64>()
-                    / img.data.len() as f64;
+                let mean =
+                    img.data.iter().map(|&x| f64::from(x)).sum::<f64>() / img.data.len() as f64;
                 assert!(mean > 0.01 && mean < 1.0, "{}: mean {mean}", v.name);
             }
             // The same part again: the same files, byte for byte.
             let again = tmp.path().join(format!("{}-again", v.name));
             let rig2 = SimRig::new(&p, &format!("{}-part", v.name), 9, Vec::new()).unwrap();
             write_capture(&v, &rig2, &again).unwrap();
-            for name in ["frame_0000.png", "frame_0005.png", "capture.csv", "capture.toml"] {
+            for name in [
+                "frame_0000.png",
+                "frame_0005.png",
+                "capture.csv",
+                "capture.toml",
+            ] {
                 assert_eq!(
                     std::fs::read(dir.join(name)).unwrap(),
                     std::fs::read(again.join(name)).unwrap(),
@@ -723,7 +743,13 @@ mod tests {
         let lambda = 0.2 * s.full_well_e;
         let want_mean = s.black_level + lambda * g;
         let want_var = (lambda + s.read_noise_e.powi(2)) * g * g + 1.0 / 12.0;
-        assert!((mean - want_mean).abs() < 0.3, "mean {mean} want {want_mean}");
-        assert!((var / want_var - 1.0).abs() < 0.05, "var {var} want {want_var}");
+        assert!(
+            (mean - want_mean).abs() < 0.3,
+            "mean {mean} want {want_mean}"
+        );
+        assert!(
+            (var / want_var - 1.0).abs() < 0.05,
+            "var {var} want {want_var}"
+        );
     }
 }

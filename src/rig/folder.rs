@@ -638,7 +638,10 @@ fn read_capture_toml(path: &Path) -> Result<CaptureToml, RigError> {
             return Err(invalid(path, format!("bit_depth = {b} must be in 1..=32")));
         }
     }
-    for (key, v) in [("black_level", t.black_level), ("white_level", t.white_level)] {
+    for (key, v) in [
+        ("black_level", t.black_level),
+        ("white_level", t.white_level),
+    ] {
         if let Some(v) = v {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(invalid(path, format!("{key} = {v} must be >= 0")));

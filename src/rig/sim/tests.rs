@@ -647,7 +647,10 @@ fn parts_of_one_design_differ_by_their_micro_texture() {
                 d_part > 1e-3,
                 "{m} {situation:?}: two parts are (nearly) identical: {d_part}"
             );
-            assert!(c_part > 0.5, "{m} {situation:?}: parts correlate {c_part:.3}");
+            assert!(
+                c_part > 0.5,
+                "{m} {situation:?}: parts correlate {c_part:.3}"
+            );
             // One design: what survives averaging over the micro-texture's
             // scale (8 × 8 px blocks) is more alike between two parts than
             // between two products. (Pixel by pixel it need not be: the
