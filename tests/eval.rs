@@ -356,7 +356,7 @@ fn unseen_rig_quick_runs_the_command_line_and_records_every_part() {
         let judged = p["verdict"].is_string();
         let error = p["error"].as_str().unwrap_or("");
         assert!(
-            judged != !error.is_empty(),
+            judged == error.is_empty(),
             "part {}: verdict {} and error {error:?}",
             p["id"],
             p["verdict"]
