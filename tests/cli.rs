@@ -167,7 +167,10 @@ fn builds_the_real_cat_photographs() {
 #[test]
 fn demo_runs_end_to_end_on_the_quick_profile() {
     let dir = tempfile::tempdir().unwrap();
-    let out = ok(&["demo", "--profile", "quick", "--out", s(dir.path())]);
+    // Identical parts, so that the new good part passes (how good parts
+    // differ is `eval`'s measurement).
+    let quick = common::quick_identical_parts_file(dir.path());
+    let out = ok(&["demo", "--profile", s(&quick), "--out", s(dir.path())]);
     assert!(out.contains("DAMAGED-1: FAIL"), "{out}");
     assert!(out.contains("GOOD-NEW-1: PASS"), "{out}");
     check_results(&dir.path().join("compare-DAMAGED-1"), 1);
@@ -306,12 +309,16 @@ fn bad_input_exits_2_naming_the_culprit() {
 fn golden_then_compare_exit_codes_follow_the_verdict() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
+    // Identical parts, so that a new good part passes (how good parts
+    // differ is `eval`'s measurement).
+    let quick_file = common::quick_identical_parts_file(dir.path());
+    let quick = s(&quick_file);
     for seed in ["1", "2", "3"] {
         let out = p(&format!("good{seed}.abtf"));
         ok(&[
             "scan",
             "--profile",
-            "quick",
+            quick,
             "--part",
             &format!("G{seed}"),
             "--seed",
@@ -347,7 +354,7 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
     ok(&[
         "scan",
         "--profile",
-        "quick",
+        quick,
         "--part",
         "B1",
         "--seed",
@@ -379,7 +386,7 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
     ok(&[
         "scan",
         "--profile",
-        "quick",
+        quick,
         "--part",
         "F1",
         "--seed",
@@ -428,7 +435,7 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
             "--sample",
             s(&wrong),
             "--profile",
-            "quick",
+            quick,
             "--out",
             s(&p("cmp-wrong")),
         ],

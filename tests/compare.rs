@@ -28,8 +28,10 @@ struct Fixture {
 static FIXTURE: OnceLock<Fixture> = OnceLock::new();
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
+/// Identical parts: these tests check what `compare` does with a part;
+/// how good parts differ is `eval`'s measurement.
 fn quick() -> Profile {
-    Profile::builtin("quick").expect("quick profile")
+    common::quick_identical_parts()
 }
 
 /// Scan a part with `profile` into `dir` and build its ABTF.

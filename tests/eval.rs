@@ -37,8 +37,16 @@ fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
         let out = dir.path().join("eval");
+        // Identical parts: these tests check the benchmark's outputs, not
+        // how good parts differ.
+        let mut quick = Profile::builtin("quick").expect("quick profile");
+        quick.sim.part_variation = 0.0;
+        let profile = dir.path().join("quick-identical.toml");
+        std::fs::write(&profile, quick.to_toml_string()).expect("write profile");
         let output = bin()
             .args(["eval", "--quick", "--seed", &SEED.to_string()])
+            .arg("--profile")
+            .arg(&profile)
             .args(["--materials", MATERIAL, "--classes", "scratch,stain"])
             .args(["--severities", "strong"])
             .args(["--per-cell", &PER_CELL.to_string()])

@@ -58,7 +58,9 @@ fn scan(dir: &Path, profile: &Profile, id: &str, seed: u64, defects: &[&str]) ->
 fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
-        let profile = Profile::builtin("quick").expect("quick profile");
+        // Identical parts, as when the golden images were made.
+        let mut profile = Profile::builtin("quick").expect("quick profile");
+        profile.sim.part_variation = 0.0;
         let parts: Vec<PathBuf> = (0..2)
             .map(|k| scan(dir.path(), &profile, &format!("good-{k}"), 1000 + k, &[]))
             .collect();

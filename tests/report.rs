@@ -26,7 +26,9 @@ static FIXTURE: OnceLock<Fixture> = OnceLock::new();
 fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("temp dir");
-        let profile = Profile::builtin("quick").expect("quick profile");
+        // Identical parts: a good part passes (how good parts differ is
+        // `eval`'s measurement).
+        let profile = common::quick_identical_parts();
         let golden = common::golden_of_good_parts(dir.path(), &profile, 3, 1000);
         Fixture {
             dir,

@@ -35,6 +35,23 @@ pub fn scan_virtual(
     out
 }
 
+/// The shipped quick profile with identical parts (`sim.part_variation` 0),
+/// for tests of what the tool does with a part, not of how good parts
+/// differ (that is `eval`'s measurement): good parts then pass.
+pub fn quick_identical_parts() -> Profile {
+    let mut p = Profile::builtin("quick").expect("quick profile");
+    p.sim.part_variation = 0.0;
+    p
+}
+
+/// [`quick_identical_parts`] written to `dir/quick-identical.toml`, for
+/// `--profile` (its name stays `quick`).
+pub fn quick_identical_parts_file(dir: &Path) -> PathBuf {
+    let path = dir.join("quick-identical.toml");
+    std::fs::write(&path, quick_identical_parts().to_toml_string()).expect("write profile");
+    path
+}
+
 /// A golden model at `dir/golden` of `n` good parts `good-<k>` (seeds
 /// `seed0 + k`), registered as the profile's compare registers.
 pub fn golden_of_good_parts(dir: &Path, profile: &Profile, n: u64, seed0: u64) -> PathBuf {
