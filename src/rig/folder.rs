@@ -275,6 +275,11 @@ impl FolderRig {
         &self.files
     }
 
+    /// The sensor keys of capture.toml (all `None` when it declares none).
+    pub fn declared_sensor(&self) -> DeclaredSensor {
+        self.sensor.unwrap_or_default()
+    }
+
     /// The `transfer` key of capture.toml, if set.
     pub fn transfer(&self) -> Option<Transfer> {
         self.transfer
