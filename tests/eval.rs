@@ -380,12 +380,9 @@ fn unseen_rig_quick_runs_the_command_line_and_records_every_part() {
     );
 }
 
-// Ignored until `build` of a capture folder without `--profile` gives an
-// ABTF that `golden` and `compare` accept: today `golden` exits 2 with
-// "… names no profile; pass --profile" for every part (the fix is issue 14
-// item 1, being made on another branch). Then every part must be judged.
+// Every part of every variant must be judged through capture folders
+// without a profile: no part may end in an error.
 #[test]
-#[ignore = "golden exits 2 with \"names no profile; pass --profile\" until capture-folder ABTFs carry their profile"]
 fn unseen_rig_quick_judges_every_part_without_a_profile() {
     let (_dir, out, output) = unseen_quick();
     assert!(

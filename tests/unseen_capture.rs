@@ -21,8 +21,12 @@ const BLACK_12: f64 = 200.0;
 const PLACEMENT_DEG: f64 = 2.5;
 
 /// The rig's scene (the virtual rig's renderer without its own sensor).
+/// Parts of one design are identical here (`part_variation = 0`), so that
+/// the noise fit can be checked against the sensor: with per-part
+/// micro-texture the lower envelope of the part-to-part variance is the
+/// texture's, several times the sensor's (conservative for the floor).
 fn scene() -> Profile {
-    let text = "[profile]\nname = \"unseen-test\"\n\n[rig]\nled_theta_deg = [8.0, 20.0, 32.0, 44.0, 56.0, 68.0]\nrotary_deg = { first = 0.0, step = 60.0, count = 6 }\narc_radius_mm = 150.0\ncamera_px = [112, 112]\nmm_per_px = 0.08\nroi_px = [16, 16, 80, 80]\n\n[sim]\nmaterial = \"coated-plastic\"\nplacement_shift_px = 3.0\nplacement_rotation_deg = 2.5\nled_drift = 0.02\nnoise = false\nirradiance = 0.5\n";
+    let text = "[profile]\nname = \"unseen-test\"\n\n[rig]\nled_theta_deg = [8.0, 20.0, 32.0, 44.0, 56.0, 68.0]\nrotary_deg = { first = 0.0, step = 60.0, count = 6 }\narc_radius_mm = 150.0\ncamera_px = [112, 112]\nmm_per_px = 0.08\nroi_px = [16, 16, 80, 80]\n\n[sim]\nmaterial = \"coated-plastic\"\npart_variation = 0.0\nplacement_shift_px = 3.0\nplacement_rotation_deg = 2.5\nled_drift = 0.02\nnoise = false\nirradiance = 0.5\n";
     Profile::from_toml_str(text, Path::new("unseen-test.toml")).expect("scene profile")
 }
 

@@ -307,6 +307,28 @@ pub struct PartRecord {
     pub seconds: f64,
 }
 
+impl PartRecord {
+    /// The record of planned part `p` before it is judged: `truth_px`
+    /// truth pixels, the true golden-from-sample transform.
+    pub fn planned(p: &PartPlan, truth_px: usize, true_transform: Rigid) -> Self {
+        Self {
+            id: p.id.clone(),
+            material: p.material.clone(),
+            kind: p.kind(),
+            severity: p.severity(),
+            seed: p.seed,
+            defect: p.defect.as_ref().map(|d| d.to_string()),
+            truth_px,
+            true_transform,
+            registered_transform: None,
+            registration_error_px: None,
+            error: None,
+            methods: Vec::new(),
+            seconds: 0.0,
+        }
+    }
+}
+
 /// Wall time of the stages, seconds (part stages summed over parts, which
 /// may have run in parallel).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -667,21 +689,7 @@ fn run_part(
     let opts = compare_options(profile, ctx.cfg);
     let result = compare(&ctx.golden_dir, &path, profile, &cmp_dir, &opts);
     let compare_s = t.elapsed().as_secs_f64();
-    let mut record = PartRecord {
-        id: p.id.clone(),
-        material: p.material.clone(),
-        kind: p.kind(),
-        severity: p.severity(),
-        seed: p.seed,
-        defect: p.defect.as_ref().map(|d| d.to_string()),
-        truth_px: regions.iter().map(Vec::len).sum(),
-        true_transform: true_gfs,
-        registered_transform: None,
-        registration_error_px: None,
-        error: None,
-        methods: Vec::new(),
-        seconds: 0.0,
-    };
+    let mut record = PartRecord::planned(p, regions.iter().map(Vec::len).sum(), true_gfs);
     let mut px = PartPixels {
         anomaly: Vec::new(),
         detections: Vec::new(),

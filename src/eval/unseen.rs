@@ -577,21 +577,7 @@ fn run_part(ctx: &CellCtx<'_>, p: &PartPlan) -> Result<(PartRecord, PartPixels),
         .reference_map
         .compose(&abtf_from_part(&scanned.rig, w, h).inverse());
     drop(scanned.rig);
-    let mut record = PartRecord {
-        id: p.id.clone(),
-        material: p.material.clone(),
-        kind: p.kind(),
-        severity: p.severity(),
-        seed: p.seed,
-        defect: p.defect.as_ref().map(|d| d.to_string()),
-        truth_px: regions.iter().map(Vec::len).sum(),
-        true_transform: true_gfs,
-        registered_transform: None,
-        registration_error_px: None,
-        error: None,
-        methods: Vec::new(),
-        seconds: 0.0,
-    };
+    let mut record = PartRecord::planned(p, regions.iter().map(Vec::len).sum(), true_gfs);
     let mut px = PartPixels {
         anomaly: Vec::new(),
         detections: Vec::new(),

@@ -683,13 +683,15 @@ mod tests {
                     assert_eq!(fr.exposure_s, Some(want), "frame {i}");
                 }
                 assert!(v.exposure_s(1) > v.exposure_s(0));
-                // Codes: black + signal; the image read linearly is
-                // code / 65535 (low bits), so its dark floor is near 64/65535.
+                // Codes: black + signal in the low 12 bits; the folder
+                // maps them through the declared levels to readings,
+                // (code − 64) / (4095 − 64): dark pixels near 0 (noise
+                // around the black level may go below), full scale 1.
                 let img = f.load(0).unwrap();
                 let min = img.data.iter().copied().fold(f32::MAX, f32::min);
                 let max = img.data.iter().copied().fold(0.0, f32::max);
-                assert!(min > 20.0 / 65535.0, "{}: min {min}", v.name);
-                assert!(max <= 4095.0 / 65535.0 + 1e-6, "{}: max {max}", v.name);
+                assert!(min > -0.01, "{}: min {min}", v.name);
+                assert!(max > 0.05 && max <= 1.0 + 1e-6, "{}: max {max}", v.name);
             } else {
                 assert_eq!(ds, Default::default(), "{}", v.name);
                 assert!(f.frames().iter().all(|fr| fr.exposure_s.is_none()));

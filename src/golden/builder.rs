@@ -1457,6 +1457,15 @@ pub(crate) fn run(
             "the sensor noise could not be fitted (too few pixels that every part covers at distinct brightness); the floor is the declared or profile noise model".to_string(),
         ),
     }
+    if let Some(fit) = &mut info.noise_fit {
+        // Never below the quantization of the sensor's bits: a fit whose
+        // bins all lie where shot noise or texture dominates cannot see the
+        // zero-signal variance, and a dark limit of 0 would score black.
+        let q = info.noise_model.dn();
+        for c in &mut fit.channels {
+            c.b = c.b.max(q * q / 12.0);
+        }
+    }
     if info.noise_fit.is_none() && info.plane_gain.is_some() {
         // The declared sensor, in reading units, so that the plane gains
         // still scale it.
