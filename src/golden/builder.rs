@@ -502,9 +502,6 @@ const CLIPPED_BLACK_WARN: f64 = 0.005;
 /// A part whose median per-situation gain against the reference lies
 /// beyond this factor (or its inverse) is named in a warning.
 const BRIGHTNESS_WARN: f64 = 1.15;
-/// The θ rings' shot-noise estimates may differ by this factor before the
-/// exposures are said to contradict the data.
-const RING_RATIO_WARN: f64 = 1.6;
 /// The inspection defaults of a model built without settings.
 fn default_inspection() -> InspectionSettings {
     Profile::from_toml_str(
@@ -562,34 +559,12 @@ fn check_noise_fit(fit: &mut NoiseFit, record: Option<&AcquisitionRecord>) {
             fit.max_reading
         ));
     }
-    let ratios: Vec<f64> = fit.ring_ratio.iter().copied().filter(|&r| r > 0.0).collect();
-    if ratios.len() >= 2 {
-        let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = ratios.iter().copied().fold(0.0, f64::max);
-        if hi > RING_RATIO_WARN * lo {
-            let given = record.is_some_and(|r| r.exposure_given);
-            fit.warnings.push(if given {
-                format!(
-                    "the noise of the θ rings differs by × {:.2} after the declared exposures: exposure_s in capture.csv does not match the images (the shot noise scales with the real exposure)",
-                    hi / lo
-                )
-            } else {
-                format!(
-                    "mixed exposures without exposure_s: the noise of the θ rings differs by × {:.2}, as it does when their exposures differ; give exposure_s per image in capture.csv",
-                    hi / lo
-                )
-            });
-        }
-    }
-    for c in &fit.channels {
-        if c.residual > 1.0 {
-            fit.warnings.push(format!(
-                "the noise fit is loose (relative residual {:.2} over {} bins): the parts' variance does not follow a·r + b + c·r² in the reading (non-linear images, or a transfer other than the one declared?); the floor follows the fit where it holds",
-                c.residual, c.bins
-            ));
-            break;
-        }
-    }
+    // The per-ring ratios (`ring_ratio`) and the fit's residual are kept
+    // in golden.json for diagnosis, not warned about: on textured and
+    // specular parts the lower envelope of the variance differs between
+    // rings by the texture, not by the exposure (a × 3 spread on the
+    // default virtual rig with one exposure), so a warning would cry wolf.
+    let _ = record;
 }
 
 /// Count the values at or below zero and the largest reading of one part

@@ -134,7 +134,7 @@ pub struct GoldenInfo {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub thresholds: Option<ThresholdCalibration>,
     /// What the build found worth saying (named warnings: too few parts to
-    /// calibrate, clipped blacks, exposures the data contradict).
+    /// calibrate, clipped blacks, a part much brighter than the reference).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
 }
