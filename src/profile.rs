@@ -1210,9 +1210,7 @@ impl Check<'_> {
                 }
             }
         };
-        let false_reject_rate = raw
-            .false_reject_rate
-            .unwrap_or(defaults::FALSE_REJECT_RATE);
+        let false_reject_rate = raw.false_reject_rate.unwrap_or(defaults::FALSE_REJECT_RATE);
         if !(false_reject_rate > 0.0 && false_reject_rate <= 0.5) {
             return Err(self.invalid(
                 "inspection.false_reject_rate",

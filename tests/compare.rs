@@ -257,7 +257,12 @@ fn each_kind_of_damage_fails_with_a_defect_on_the_truth() {
         // an albedo fault either way; the classifier's boundary is open work.
         let accepted = best.1.class == class
             || (class == DefectClass::Stain && best.1.class == DefectClass::Coating);
-        assert!(accepted, "{spec}: class {:?}: {}", best.1.class, describe(&r));
+        assert!(
+            accepted,
+            "{spec}: class {:?}: {}",
+            best.1.class,
+            describe(&r)
+        );
         assert_eq!(r.defects.len(), 1, "{spec}: {}", describe(&r));
         check_results(&out, r.verdict);
         // The angular response of every defect, one row per situation.

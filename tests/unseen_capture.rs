@@ -43,7 +43,14 @@ fn ring_gain(ring: usize) -> f64 {
 }
 
 /// Write part `id` as a capture folder at `dir`.
-fn write_capture(dir: &Path, id: &str, seed: u64, defects: &[&str], rotation: f64, sensor: &Sensor) {
+fn write_capture(
+    dir: &Path,
+    id: &str,
+    seed: u64,
+    defects: &[&str],
+    rotation: f64,
+    sensor: &Sensor,
+) {
     write_capture_scaled(dir, id, seed, defects, rotation, sensor, 1.0)
 }
 
@@ -90,7 +97,9 @@ fn write_capture_scaled(
             .map(|&r| {
                 let e = (f64::from(r) * k).clamp(0.0, 1.0) * FULL_WELL_E;
                 let e = e + e.sqrt() * n.sample(&mut rng) + READ_NOISE_E * n.sample(&mut rng);
-                let code = (sensor.black + e / FULL_WELL_E * white).round().clamp(0.0, 4095.0);
+                let code = (sensor.black + e / FULL_WELL_E * white)
+                    .round()
+                    .clamp(0.0, 4095.0);
                 (code as u16) * 16
             })
             .collect();
@@ -142,7 +151,14 @@ fn s(p: &Path) -> &str {
 }
 
 /// Capture and build part `id` without a profile; the ABTF's path.
-fn part(root: &Path, id: &str, seed: u64, defects: &[&str], rotation: f64, sensor: &Sensor) -> PathBuf {
+fn part(
+    root: &Path,
+    id: &str,
+    seed: u64,
+    defects: &[&str],
+    rotation: f64,
+    sensor: &Sensor,
+) -> PathBuf {
     let dir = root.join(format!("cap-{id}"));
     write_capture(&dir, id, seed, defects, rotation, sensor);
     let out = root.join(format!("{id}.abtf"));
@@ -175,10 +191,14 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     let o = bin(&args);
     assert!(o.status.success(), "golden: {}", text(&o));
     if std::env::var_os("ABTF_SHOW").is_some() {
-        eprintln!("{}", std::fs::read_to_string(golden.join("golden.json")).unwrap_or_default());
+        eprintln!(
+            "{}",
+            std::fs::read_to_string(golden.join("golden.json")).unwrap_or_default()
+        );
     }
     let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(golden.join("golden.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(golden.join("golden.json")).unwrap())
+            .unwrap();
     // The settings are the capture defaults, recorded in the model.
     let source = info["settings"]["source"].as_str().unwrap_or("");
     assert!(source.starts_with("defaults"), "settings source {source:?}");
@@ -215,9 +235,24 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     // A good part passes, a scratched one fails: with the calibrated
     // thresholds, and the same per-situation limits.
     let good = part(root, "good", 900, &[], 1.0, &sensor);
-    let bad = part(root, "bad", 901, &["scratch:x=40,y=36,length=30,angle=30,width=1.5"], -1.0, &sensor);
+    let bad = part(
+        root,
+        "bad",
+        901,
+        &["scratch:x=40,y=36,length=30,angle=30,width=1.5"],
+        -1.0,
+        &sensor,
+    );
     let r_good = root.join("r-good");
-    let o = bin(&["compare", "--golden", s(&golden), "--sample", s(&good), "--out", s(&r_good)]);
+    let o = bin(&[
+        "compare",
+        "--golden",
+        s(&golden),
+        "--sample",
+        s(&good),
+        "--out",
+        s(&r_good),
+    ]);
     assert_eq!(o.status.code(), Some(0), "good part: {}", text(&o));
     common::check_results(&r_good, 0);
     let sg = summary(&r_good);
@@ -232,7 +267,15 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     let (lo, hi) = (sat[0].as_f64().unwrap(), sat[1].as_f64().unwrap());
     assert!(hi > lo * 1.5, "saturation per situation {lo} … {hi}");
     let r_bad = root.join("r-bad");
-    let o = bin(&["compare", "--golden", s(&golden), "--sample", s(&bad), "--out", s(&r_bad)]);
+    let o = bin(&[
+        "compare",
+        "--golden",
+        s(&golden),
+        "--sample",
+        s(&bad),
+        "--out",
+        s(&r_bad),
+    ]);
     assert_eq!(o.status.code(), Some(1), "scratched part: {}", text(&o));
     common::check_results(&r_bad, 1);
     assert!(summary(&r_bad)["defect_count"].as_u64().unwrap() >= 1);
@@ -309,11 +352,26 @@ fn clipped_blacks_are_named() {
     let o = bin(&["golden", "--out", s(&golden), s(&part)]);
     assert!(o.status.success(), "golden: {}", text(&o));
     let info = std::fs::read_to_string(golden.join("golden.json")).unwrap();
-    assert!(info.contains("clipped blacks"), "no clipped-black warning: {info}");
+    assert!(
+        info.contains("clipped blacks"),
+        "no clipped-black warning: {info}"
+    );
     // compare repeats it.
     let r = root.join("r");
-    let o = bin(&["compare", "--golden", s(&golden), "--sample", s(&part), "--out", s(&r)]);
-    assert!(o.status.code().is_some_and(|c| c < 2), "compare: {}", text(&o));
+    let o = bin(&[
+        "compare",
+        "--golden",
+        s(&golden),
+        "--sample",
+        s(&part),
+        "--out",
+        s(&r),
+    ]);
+    assert!(
+        o.status.code().is_some_and(|c| c < 2),
+        "compare: {}",
+        text(&o)
+    );
     let sj = std::fs::read_to_string(r.join("summary.json")).unwrap();
     assert!(sj.contains("golden model: clipped blacks"), "{sj}");
 }

@@ -38,25 +38,25 @@
 //! Any failure, or a cancel, removes the temporary folder, so the target is
 //! either untouched or complete.
 
+use super::calibration;
 use super::model::{
     COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
     MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
 use super::noise::storage_step_of;
+use super::noise_fit::{self, NoiseFit, NoiseSamples};
 use super::welford;
 use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
-use crate::image_buf::ImageF32;
-use super::calibration;
-use super::noise_fit::{self, NoiseFit, NoiseSamples};
 use crate::build::AcquisitionRecord;
+use crate::image_buf::ImageF32;
 use crate::inspect::deviation::{PixelAccum, ScoreLimits, SpreadModel, misregistration_variance};
-use crate::profile::{InspectionSettings, Profile};
 use crate::inspect::planes::{
     AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
 };
 use crate::inspect::{RegistrationResult, Rigid, register_with_angular, warp_rigid_into};
 use crate::lighting::{Situation, SituationTable};
+use crate::profile::{InspectionSettings, Profile};
 use rayon::prelude::*;
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -707,12 +707,11 @@ impl PartSource<'_> {
         let (values, valid): (&mut [f32], Option<&[bool]>) = match &placement.rigid {
             None => (&mut b.img.data, mask),
             Some(rigid) => {
-                warp_rigid_into(&b.img, rigid, self.resample, &mut b.warped, &mut b.valid).map_err(
-                    |source| GoldenError::Warp {
+                warp_rigid_into(&b.img, rigid, self.resample, &mut b.warped, &mut b.valid)
+                    .map_err(|source| GoldenError::Warp {
                         path: self.inputs[k].path.clone(),
                         source,
-                    },
-                )?;
+                    })?;
                 if let Some(m) = mask {
                     // The part's mask over all situations, not this
                     // plane's own (which may admit more pixels).
@@ -1262,9 +1261,12 @@ pub(crate) fn run(
     let (ring_of, rings) = ring_index(&frame.situations);
     // Noise samples: at most MAX_SAMPLES over all planes, evenly strided.
     let full_px = total_count.iter().filter(|&&c| c == n_full).count();
-    let stride = (full_px * ch * situations).div_ceil(noise_fit::MAX_SAMPLES).max(1);
-    let noise_parts: Vec<std::sync::Mutex<Option<NoiseSamples>>> =
-        (0..situations).map(|_| std::sync::Mutex::new(None)).collect();
+    let stride = (full_px * ch * situations)
+        .div_ceil(noise_fit::MAX_SAMPLES)
+        .max(1);
+    let noise_parts: Vec<std::sync::Mutex<Option<NoiseSamples>>> = (0..situations)
+        .map(|_| std::sync::Mutex::new(None))
+        .collect();
     let source = PartSource {
         inputs: &inputs,
         placements: &placements,
@@ -1390,7 +1392,8 @@ pub(crate) fn run(
         logs.sort_by(f64::total_cmp);
         let median = logs[logs.len() / 2];
         if median.abs() > BRIGHTNESS_WARN.ln() {
-            let given = AcquisitionRecord::of(inputs[k].reader.header()).is_some_and(|r| r.exposure_given);
+            let given =
+                AcquisitionRecord::of(inputs[k].reader.header()).is_some_and(|r| r.exposure_given);
             warnings.push(format!(
                 "{}: × {:.2} the brightness of the reference in the median situation (normalized per situation); {}",
                 inputs[k].path.display(),
@@ -1471,7 +1474,14 @@ pub(crate) fn run(
     } else {
         Vec::new()
     };
-    let loo = LooSet::new(&loo_parts, &source, &total_count, &frame, &info, inspection.score_rank)?;
+    let loo = LooSet::new(
+        &loo_parts,
+        &source,
+        &total_count,
+        &frame,
+        &info,
+        inspection.score_rank,
+    )?;
     let limits: Vec<ScoreLimits> = (0..situations)
         .map(|i| {
             info.score_limits(

@@ -72,7 +72,11 @@ impl TailFit {
             (-y / self.scale).exp()
         } else {
             let base = 1.0 + self.shape * y / self.scale;
-            if base <= 0.0 { 0.0 } else { base.powf(-1.0 / self.shape) }
+            if base <= 0.0 {
+                0.0
+            } else {
+                base.powf(-1.0 / self.shape)
+            }
         };
         self.p_u * s
     }
@@ -120,7 +124,8 @@ impl ThresholdCalibration {
     /// Check the values a model may carry; `Err` names the field.
     pub fn validate(&self) -> Result<(), String> {
         let ok = |v: f64| v.is_finite() && v > 0.0;
-        if !ok(self.threshold_high) || !(self.threshold_low.is_finite() && self.threshold_low >= 0.0)
+        if !ok(self.threshold_high)
+            || !(self.threshold_low.is_finite() && self.threshold_low >= 0.0)
         {
             return Err(format!(
                 "thresholds.threshold_high = {}, threshold_low = {} (must be finite, > 0 and >= 0)",
@@ -153,7 +158,11 @@ pub struct NullScores<'a> {
 
 /// Calibrate the thresholds for `false_reject_rate` per part, keeping
 /// `low_ratio` = low / high.
-pub fn calibrate(null: &NullScores<'_>, false_reject_rate: f64, low_ratio: f64) -> ThresholdCalibration {
+pub fn calibrate(
+    null: &NullScores<'_>,
+    false_reject_rate: f64,
+    low_ratio: f64,
+) -> ThresholdCalibration {
     let mut all: Vec<f32> = null
         .maps
         .iter()
@@ -368,7 +377,11 @@ mod tests {
             0.5,
         );
         let t = c.tail.expect("tail fit");
-        assert!(t.extremal_index > 0.8, "independent pixels: θ {}", t.extremal_index);
+        assert!(
+            t.extremal_index > 0.8,
+            "independent pixels: θ {}",
+            t.extremal_index
+        );
         assert!(
             (4.5..5.6).contains(&c.threshold_high),
             "threshold {} ({c:?})",

@@ -34,13 +34,13 @@ pub mod noise_fit;
 mod welford;
 
 pub use builder::{registration_image, registration_image_of};
+pub use calibration::ThresholdCalibration;
 pub use model::{
     COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, GoldenSettings,
     INFO_FILE, M2_FILE, MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
-pub use calibration::ThresholdCalibration;
-pub use noise_fit::NoiseFit;
 pub use noise::NoiseModel;
+pub use noise_fit::NoiseFit;
 pub use welford::{RunningStats, sample_variance};
 
 use crate::abtf::AbtfError;

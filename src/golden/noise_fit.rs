@@ -163,7 +163,9 @@ impl NoiseFit {
         for (k, c) in self.channels.iter().enumerate() {
             for (key, v) in [("a", c.a), ("b", c.b), ("c", c.c)] {
                 if !(v.is_finite() && v >= 0.0) {
-                    return Err(format!("noise_fit.channels[{k}].{key} = {v} (must be finite and >= 0)"));
+                    return Err(format!(
+                        "noise_fit.channels[{k}].{key} = {v} (must be finite and >= 0)"
+                    ));
                 }
             }
             // A variance above full scale squared at zero signal is no
@@ -312,7 +314,8 @@ impl NoiseSamples {
                 let r = self.sum_r[k][bi as usize] / self.count[k][bi as usize].max(1) as f64;
                 let m = fit.variance(r);
                 if a * r > b && m > 0.0 {
-                    per_ring[(ring as usize).min(ring_ratio.len() - 1)].push((f64::from(v) / m) as f32);
+                    per_ring[(ring as usize).min(ring_ratio.len() - 1)]
+                        .push((f64::from(v) / m) as f32);
                 }
             }
             for (i, vals) in per_ring.iter_mut().enumerate() {
@@ -521,7 +524,9 @@ mod tests {
             let sd = (mu / full_well + read * read).sqrt();
             let vals: Vec<f64> = (0..parts)
                 .map(|_| {
-                    let t = Normal::new(0.0, texture.max(1e-300)).unwrap().sample(&mut rng);
+                    let t = Normal::new(0.0, texture.max(1e-300))
+                        .unwrap()
+                        .sample(&mut rng);
                     mu + t + sd * Normal::new(0.0, 1.0).unwrap().sample(&mut rng)
                 })
                 .collect();
@@ -532,7 +537,10 @@ mod tests {
         let fit = samples.fit(parts as u32 - 1, 1).expect("fit");
         let c = fit.channels[0];
         let fw = c.full_well_e().expect("shot slope");
-        assert!((fw - full_well).abs() < 0.12 * full_well, "full well {fw}: {c:?}");
+        assert!(
+            (fw - full_well).abs() < 0.12 * full_well,
+            "full well {fw}: {c:?}"
+        );
         assert!(c.c < 1e-4, "relative variance {}", c.c);
     }
 }

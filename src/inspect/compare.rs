@@ -483,11 +483,18 @@ pub fn compare(
                     // the same computed here.
                     if !golden.stored_spread_plane(i, &mut spread)? {
                         golden.m2_plane(i, &mut m2)?;
-                        let floors: Vec<[f64; 3]> =
-                            (0..ch).map(|k| golden.info().floor_coefficients(i, k)).collect();
+                        let floors: Vec<[f64; 3]> = (0..ch)
+                            .map(|k| golden.info().floor_coefficients(i, k))
+                            .collect();
                         misregistration_variance(&mean, width as usize, ch, &mut extra);
-                        spread_model
-                            .spread_plane_with(&mean, &m2, &mut spread, &mut sat, &floors, &extra);
+                        spread_model.spread_plane_with(
+                            &mean,
+                            &m2,
+                            &mut spread,
+                            &mut sat,
+                            &floors,
+                            &extra,
+                        );
                     }
                     // The gain from the interpolated value, also for the
                     // envelope: the uncompensated one is biased by the very
@@ -1296,7 +1303,10 @@ pub fn threshold_source(profile: &Profile, golden: &GoldenModel) -> String {
             "calibrated: {} over {} golden parts, false-reject rate {} per part",
             c.method, c.parts, c.false_reject_rate
         ),
-        (None, false) => format!("profile {} defaults (the golden model is not calibrated)", profile.name),
+        (None, false) => format!(
+            "profile {} defaults (the golden model is not calibrated)",
+            profile.name
+        ),
     }
 }
 

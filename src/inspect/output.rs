@@ -289,7 +289,10 @@ fn summary_json(
     let exposure = ctx.profile.acquisition.exposure_s;
     let range = |f: fn(&super::deviation::ScoreLimits) -> f32| {
         let v = ctx.limits.0.iter().map(|l| f64::from(f(l)));
-        [v.clone().fold(f64::INFINITY, f64::min), v.fold(0.0, f64::max)]
+        [
+            v.clone().fold(f64::INFINITY, f64::min),
+            v.fold(0.0, f64::max),
+        ]
     };
     let sat_range = range(|l| l.saturated);
     let dark_range = range(|l| l.dark);

@@ -682,14 +682,23 @@ fn read_capture_toml(path: &Path) -> Result<CaptureToml, RigError> {
             return Err(invalid(path, format!("bit_depth = {b} must be 1..=16")));
         }
     }
-    for (key, v) in [("black_level", t.black_level), ("read_noise_e", t.read_noise_e)] {
+    for (key, v) in [
+        ("black_level", t.black_level),
+        ("read_noise_e", t.read_noise_e),
+    ] {
         if let Some(v) = v {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(invalid(path, format!("{key} = {v} must be finite and >= 0")));
+                return Err(invalid(
+                    path,
+                    format!("{key} = {v} must be finite and >= 0"),
+                ));
             }
         }
     }
-    for (key, v) in [("white_level", t.white_level), ("full_well_e", t.full_well_e)] {
+    for (key, v) in [
+        ("white_level", t.white_level),
+        ("full_well_e", t.full_well_e),
+    ] {
         if let Some(v) = v {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(path, format!("{key} = {v} must be finite and > 0")));
