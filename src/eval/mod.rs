@@ -307,6 +307,29 @@ pub struct PartRecord {
     pub seconds: f64,
 }
 
+/// Match one method's detections of a part against its truth and keep its
+/// record and maps.
+pub(crate) fn record_method(
+    record: &mut PartRecord,
+    px: &mut PartPixels,
+    anomaly: Vec<f32>,
+    dets: Vec<Vec<u32>>,
+    verdict: Verdict,
+) {
+    let refs: Vec<&[u32]> = dets.iter().map(|d| d.as_slice()).collect();
+    let mm = metrics::match_detections(&px.truth, &refs);
+    record.methods.push(MethodRecord {
+        image_score: anomaly.iter().copied().fold(0.0, f32::max),
+        verdict,
+        detections: dets.len(),
+        found: mm.found,
+        best_overlap: mm.best_overlap,
+        false_detections: mm.false_detections,
+    });
+    px.anomaly.push(anomaly);
+    px.detections.push(dets);
+}
+
 impl PartRecord {
     /// The record of planned part `p` before it is judged: `truth_px`
     /// truth pixels, the true golden-from-sample transform.
@@ -743,18 +766,7 @@ fn run_part(
                             (sc.anomaly, dets, verdict)
                         }
                     };
-                let refs: Vec<&[u32]> = dets.iter().map(|d| d.as_slice()).collect();
-                let mm = metrics::match_detections(&px.truth, &refs);
-                record.methods.push(MethodRecord {
-                    image_score: anomaly.iter().copied().fold(0.0, f32::max),
-                    verdict,
-                    detections: dets.len(),
-                    found: mm.found,
-                    best_overlap: mm.best_overlap,
-                    false_detections: mm.false_detections,
-                });
-                px.anomaly.push(anomaly);
-                px.detections.push(dets);
+                record_method(&mut record, &mut px, anomaly, dets, verdict);
             }
             baselines_s = t.elapsed().as_secs_f64();
         }

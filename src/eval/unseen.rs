@@ -24,8 +24,8 @@ use super::baselines::{Baseline, BaselineGolden, baseline_images};
 use super::plan::{PartPlan, PlanCounts, part_seed, plan_material, severity_name};
 use super::variants::{RigVariant, variant, variants, write_capture};
 use super::{
-    EvalArgs, EvalConfig, EvalError, MapPolicy, Method, MethodRecord, MetricsRow, PartPixels,
-    PartRecord, abtf_from_part, class_label, io_err, metrics, prepare_out_dir, remove_dir,
+    EvalArgs, EvalConfig, EvalError, MapPolicy, Method, MetricsRow, PartPixels, PartRecord,
+    abtf_from_part, class_label, io_err, metrics, prepare_out_dir, record_method, remove_dir,
     severity_label, table, truth_in_golden,
 };
 use crate::abtf::AbtfReader;
@@ -675,18 +675,7 @@ fn score(
                 (sc.anomaly, dets, verdict)
             }
         };
-        let refs: Vec<&[u32]> = dets.iter().map(|d| d.as_slice()).collect();
-        let mm = metrics::match_detections(&px.truth, &refs);
-        record.methods.push(MethodRecord {
-            image_score: anomaly.iter().copied().fold(0.0, f32::max),
-            verdict,
-            detections: dets.len(),
-            found: mm.found,
-            best_overlap: mm.best_overlap,
-            false_detections: mm.false_detections,
-        });
-        px.anomaly.push(anomaly);
-        px.detections.push(dets);
+        record_method(record, px, anomaly, dets, verdict);
     }
     Ok(())
 }
