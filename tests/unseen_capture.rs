@@ -161,10 +161,28 @@ fn part(
 ) -> PathBuf {
     let dir = root.join(format!("cap-{id}"));
     write_capture(&dir, id, seed, defects, rotation, sensor);
+    build(root, &dir, id)
+}
+
+/// `build DIR` without a profile into `root/<id>.abtf`.
+fn build(root: &Path, dir: &Path, id: &str) -> PathBuf {
     let out = root.join(format!("{id}.abtf"));
-    let o = bin(&["build", s(&dir), "--out", s(&out)]);
+    let o = bin(&["build", s(dir), "--out", s(&out)]);
     assert!(o.status.success(), "build {id}: {}", text(&o));
     out
+}
+
+/// `compare` of `sample` against `golden` into `out`.
+fn compare(golden: &Path, sample: &Path, out: &Path) -> Output {
+    bin(&[
+        "compare",
+        "--golden",
+        s(golden),
+        "--sample",
+        s(sample),
+        "--out",
+        s(out),
+    ])
 }
 
 fn summary(dir: &Path) -> serde_json::Value {
@@ -244,15 +262,7 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
         &sensor,
     );
     let r_good = root.join("r-good");
-    let o = bin(&[
-        "compare",
-        "--golden",
-        s(&golden),
-        "--sample",
-        s(&good),
-        "--out",
-        s(&r_good),
-    ]);
+    let o = compare(&golden, &good, &r_good);
     assert_eq!(o.status.code(), Some(0), "good part: {}", text(&o));
     common::check_results(&r_good, 0);
     let sg = summary(&r_good);
@@ -267,15 +277,7 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     let (lo, hi) = (sat[0].as_f64().unwrap(), sat[1].as_f64().unwrap());
     assert!(hi > lo * 1.5, "saturation per situation {lo} … {hi}");
     let r_bad = root.join("r-bad");
-    let o = bin(&[
-        "compare",
-        "--golden",
-        s(&golden),
-        "--sample",
-        s(&bad),
-        "--out",
-        s(&r_bad),
-    ]);
+    let o = compare(&golden, &bad, &r_bad);
     assert_eq!(o.status.code(), Some(1), "scratched part: {}", text(&o));
     common::check_results(&r_bad, 1);
     assert!(summary(&r_bad)["defect_count"].as_u64().unwrap() >= 1);
@@ -303,10 +305,7 @@ fn undeclared_mixed_exposures_and_a_lone_part_are_named() {
                 .map(|l| l.rsplit_once(',').map_or(l, |(a, _)| a).to_string() + "\n")
                 .collect();
             std::fs::write(dir.join("capture.csv"), stripped).unwrap();
-            let out = root.join(format!("{id}.abtf"));
-            let o = bin(&["build", s(&dir), "--out", s(&out)]);
-            assert!(o.status.success(), "build: {}", text(&o));
-            out
+            build(root, &dir, &id)
         })
         .collect();
     let golden = root.join("golden");
@@ -345,9 +344,7 @@ fn clipped_blacks_are_named() {
     };
     let dir = root.join("cap-C1");
     write_capture_scaled(&dir, "C1", 501, &[], 0.0, &sensor, 0.002);
-    let part = root.join("C1.abtf");
-    let o = bin(&["build", s(&dir), "--out", s(&part)]);
-    assert!(o.status.success(), "build: {}", text(&o));
+    let part = build(root, &dir, "C1");
     let golden = root.join("golden");
     let o = bin(&["golden", "--out", s(&golden), s(&part)]);
     assert!(o.status.success(), "golden: {}", text(&o));
@@ -358,15 +355,7 @@ fn clipped_blacks_are_named() {
     );
     // compare repeats it.
     let r = root.join("r");
-    let o = bin(&[
-        "compare",
-        "--golden",
-        s(&golden),
-        "--sample",
-        s(&part),
-        "--out",
-        s(&r),
-    ]);
+    let o = compare(&golden, &part, &r);
     assert!(
         o.status.code().is_some_and(|c| c < 2),
         "compare: {}",
