@@ -70,6 +70,10 @@ enum Command {
         resume: bool,
         #[arg(long)]
         out: PathBuf,
+        /// Replace --out even when it is not a regular file (a device node,
+        /// a FIFO, a folder).
+        #[arg(long)]
+        force: bool,
     },
     /// Build an ABTF from a capture folder.
     Build {
@@ -85,6 +89,9 @@ enum Command {
         /// Override the profile's sample type.
         #[arg(long, value_enum)]
         sample_type: Option<SampleTypeArg>,
+        /// Replace --out even when it is not a regular file.
+        #[arg(long)]
+        force: bool,
     },
     /// Learn (or extend) a golden model from good parts.
     Golden {
@@ -128,6 +135,9 @@ enum Command {
         /// inspection.coarse_to_fine).
         #[arg(long)]
         coarse_to_fine: bool,
+        /// Replace --out even when it is not a results folder of compare.
+        #[arg(long)]
+        force: bool,
     },
     /// Accuracy benchmark on the virtual rig: multi-light against two single-image baselines.
     Eval(abtf_inspect::eval::EvalArgs),
@@ -223,6 +233,8 @@ fn run(cli: Cli) -> Result<Outcome> {
         abtf_inspect::tui::run(&abtf_inspect::tui::TuiOptions::default())?;
         return Ok(Outcome::Ok);
     };
+    // Interrupts remove the temporaries of the outputs being written.
+    abtf_inspect::fsutil::install_signal_cleanup().context("cannot install the signal handlers")?;
     match command {
         Command::Demo { out, profile } => demo(out, &profile),
         Command::Scan {
@@ -236,7 +248,9 @@ fn run(cli: Cli) -> Result<Outcome> {
             truth,
             resume,
             out,
+            force,
         } => {
+            let out = file_output(&out, force)?;
             let profile = load_profile(&profile)?;
             let report = scan(
                 &profile,
@@ -261,7 +275,9 @@ fn run(cli: Cli) -> Result<Outcome> {
             profile,
             resample,
             sample_type,
+            force,
         } => {
+            let out = file_output(&out, force)?;
             let profile = profile.as_deref().map(load_profile).transpose()?;
             let rig = FolderRig::open(&capture_dir, profile.as_ref())
                 .with_context(|| format!("cannot read capture folder {}", capture_dir.display()))?;
@@ -284,6 +300,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             replace,
             profile,
         } => {
+            let out = golden_output(&out)?;
             let (profile, source) = match profile {
                 Some(p) => (load_profile(&p)?, format!("--profile {p}")),
                 None => profile_of_part(&parts[0])?,
@@ -319,6 +336,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             profile,
             situations,
             coarse_to_fine,
+            force,
         } => {
             let mut profile = match profile {
                 Some(p) => load_profile(&p)?,
@@ -331,11 +349,21 @@ fn run(cli: Cli) -> Result<Outcome> {
             if coarse_to_fine {
                 profile.inspection.coarse_to_fine = true;
             }
-            let result = compare_part(&golden, &sample, &profile, &out)?;
-            Ok(match result.verdict {
-                Verdict::Pass => Outcome::Ok,
-                Verdict::Fail => Outcome::Fail,
-            })
+            let result = compare_part(&golden, &sample, &profile, &out, force)?;
+            match result.verdict {
+                Verdict::Pass => Ok(Outcome::Ok),
+                Verdict::Fail => Ok(Outcome::Fail),
+                Verdict::Invalid => bail!(
+                    "{}: no verdict: {} (results in {})",
+                    sample.display(),
+                    result
+                        .evidence
+                        .cause
+                        .as_deref()
+                        .unwrap_or("too little was scored"),
+                    result.out_dir.display()
+                ),
+            }
         }
         Command::Eval(args) => {
             if args.unseen_rig {
@@ -442,6 +470,37 @@ fn profile_of_golden(golden: &Path, sample: &Path) -> Result<Profile> {
             .with_context(|| format!("the settings recorded in {}", path.display()));
     }
     Ok(profile_of_part(sample)?.0)
+}
+
+/// The output rules for a file (`scan --out`, `build --out`): missing or
+/// a regular file, else refused unless `--force`; a symbolic link is
+/// resolved (and said), and stale temporaries of killed runs are swept.
+fn file_output(out: &Path, force: bool) -> Result<PathBuf> {
+    use abtf_inspect::fsutil::{OutputKind, check_output, sweep_stale};
+    let o = check_output(out, OutputKind::File, force, &|_| Ok(()))?;
+    if let Some(note) = &o.note {
+        eprintln!("note: {note}");
+    }
+    for p in sweep_stale(&o.path) {
+        eprintln!("note: removed {}, left by an interrupted run", p.display());
+    }
+    Ok(o.path)
+}
+
+/// The output rules for a golden model folder: a symbolic link is resolved
+/// (so `--extend` updates the linked model, never replaces the link);
+/// whether the folder may be created, replaced or extended is the golden
+/// builder's to say. Stale temporaries of killed runs are swept.
+fn golden_output(out: &Path) -> Result<PathBuf> {
+    use abtf_inspect::fsutil::{OutputKind, check_output, sweep_stale};
+    let o = check_output(out, OutputKind::Folder, true, &|_| Ok(()))?;
+    if let Some(note) = &o.note {
+        eprintln!("note: {note}");
+    }
+    for p in sweep_stale(&o.path) {
+        eprintln!("note: removed {}, left by an interrupted run", p.display());
+    }
+    Ok(o.path)
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {
@@ -612,8 +671,10 @@ fn compare_part(
     sample: &Path,
     profile: &Profile,
     out: &Path,
+    force: bool,
 ) -> Result<CompareResult> {
-    let opts = CompareOptions::from_profile(profile);
+    let mut opts = CompareOptions::from_profile(profile);
+    opts.force = force;
     let r = compare(golden, sample, profile, out, &opts)?;
     let reg = &r.registration.golden_from_sample;
     println!(
@@ -642,7 +703,7 @@ fn compare_part(
     for w in &r.warnings {
         println!("  note: {w}");
     }
-    println!("  results: {}", out.display());
+    println!("  results: {}", r.out_dir.display());
     Ok(r)
 }
 
@@ -735,7 +796,7 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
         )?;
         print_build(&r);
         let compare_dir = dir.join(format!("compare-{part}"));
-        let result = compare_part(&golden, &path, &profile, &compare_dir)?;
+        let result = compare_part(&golden, &path, &profile, &compare_dir, false)?;
         // The operator's report of it (and the batch index beside it).
         let report = abtf_inspect::report::write_report(
             &compare_dir,

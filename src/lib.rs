@@ -12,7 +12,7 @@ pub mod bench;
 pub mod build;
 pub mod calibrate;
 pub mod eval;
-mod fsutil;
+pub mod fsutil;
 pub mod golden;
 pub mod history;
 pub mod hsh;

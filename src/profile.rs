@@ -85,6 +85,8 @@ mod defaults {
     pub const DARK_SIGMA: f64 = 3.0;
     pub const CLOSING_RADIUS_PX: i64 = 1;
     pub const MAX_INVALID_FRACTION: f64 = 0.001;
+    /// Half of the part's pixels must be scored in at least one situation.
+    pub const MIN_SCORED_FRACTION: f64 = 0.5;
 }
 
 /// Largest accepted `inspection.score_rank`.
@@ -374,6 +376,11 @@ pub struct InspectionSettings {
     /// Verdict rule: fail when more than this fraction of the sample's
     /// values are NaN or infinite (they are never scored). [0, 1].
     pub max_invalid_fraction: f64,
+    /// Evidence for a verdict: at least this fraction of the part's pixels
+    /// (the golden frame) must be scored in at least one lighting situation,
+    /// else the verdict is `invalid` (exit 2, never pass). [0, 1]; 0 turns
+    /// the check off.
+    pub min_scored_fraction: f64,
     /// Verdict rules per defect class (`[inspection.max_count_per_class]`);
     /// a class without a limit is bounded only by `max_defect_count`.
     pub max_count_per_class: ClassLimits,
@@ -719,6 +726,8 @@ struct RawInspection {
     closing_radius_px: Option<i64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     max_invalid_fraction: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    min_scored_fraction: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     situations: Option<RawSituations>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -1255,6 +1264,13 @@ impl Check<'_> {
                 |x| (0.0..=1.0).contains(&x),
                 "must be a fraction in [0, 1]",
             )?,
+            min_scored_fraction: self.number(
+                "inspection.min_scored_fraction",
+                raw.min_scored_fraction
+                    .unwrap_or(defaults::MIN_SCORED_FRACTION),
+                |x| (0.0..=1.0).contains(&x),
+                "must be a fraction in [0, 1]",
+            )?,
             max_count_per_class,
         })
     }
@@ -1464,6 +1480,7 @@ impl Profile {
                 dark_sigma: Some(i.dark_sigma),
                 closing_radius_px: Some(i64::from(i.closing_radius_px)),
                 max_invalid_fraction: Some(i.max_invalid_fraction),
+                min_scored_fraction: Some(i.min_scored_fraction),
                 situations: match &i.situations {
                     SituationSelection::All => None,
                     SituationSelection::Auto(_) => {
@@ -1669,10 +1686,11 @@ threshold_low = 3.0
             (2, 0.98, 3.0)
         );
         assert_eq!((i.closing_radius_px, i.max_invalid_fraction), (1, 0.001));
+        assert_eq!(i.min_scored_fraction, 0.5);
         assert!(i.max_count_per_class.is_empty());
         let text = format!(
             "{BASE}score_rank = 1\nsaturation_level = 0.9\ndark_sigma = 0\nclosing_radius_px = 0\n\
-             max_invalid_fraction = 0.5\n[inspection.max_count_per_class]\nscratch = 0\nstain = 3\n"
+             max_invalid_fraction = 0.5\nmin_scored_fraction = 0.9\n[inspection.max_count_per_class]\nscratch = 0\nstain = 3\n"
         );
         let p = parse(&text).expect("valid");
         let i = &p.inspection;
@@ -1681,6 +1699,7 @@ threshold_low = 3.0
             (i.saturation_level, i.dark_sigma, i.max_invalid_fraction),
             (0.9, 0.0, 0.5)
         );
+        assert_eq!(i.min_scored_fraction, 0.9);
         assert_eq!(i.max_count_per_class.get("scratch"), Some(0));
         assert_eq!(i.max_count_per_class.get("stain"), Some(3));
         assert_eq!(i.max_count_per_class.get("dent"), None);
@@ -1694,6 +1713,14 @@ threshold_low = 3.0
             (
                 "max_invalid_fraction = 2",
                 "inspection.max_invalid_fraction",
+            ),
+            (
+                "min_scored_fraction = 1.5",
+                "inspection.min_scored_fraction",
+            ),
+            (
+                "min_scored_fraction = -0.1",
+                "inspection.min_scored_fraction",
             ),
             (
                 "[inspection.max_count_per_class]\ndent = -1",

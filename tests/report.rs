@@ -354,6 +354,11 @@ fn missing_golden_model_still_writes_a_report_that_says_why() {
         serde_json::from_str(&std::fs::read_to_string(copy.join("summary.json")).expect("summary"))
             .expect("json");
     summary["golden"]["path"] = serde_json::json!("/nonexistent/golden");
+    // An edited summary is no longer the run's: drop the run id and the
+    // manifest (a folder as written before run ids, which the report
+    // accepts with a warning).
+    summary.as_object_mut().expect("object").remove("run_id");
+    std::fs::remove_file(copy.join("run.json")).expect("manifest");
     std::fs::write(copy.join("summary.json"), summary.to_string()).expect("write");
     let r = write_report(
         &copy,
@@ -363,6 +368,11 @@ fn missing_golden_model_still_writes_a_report_that_says_why() {
     .expect("report");
     assert!(
         r.warnings.iter().any(|w| w.contains("/nonexistent/golden")),
+        "{:?}",
+        r.warnings
+    );
+    assert!(
+        r.warnings.iter().any(|w| w.contains("before run ids")),
         "{:?}",
         r.warnings
     );

@@ -212,6 +212,8 @@ impl TempDir {
         tmp.push(format!(".tmp-{}-{n}", std::process::id()));
         let path = target.with_file_name(tmp);
         std::fs::create_dir(&path).map_err(|e| io_err(&path, e))?;
+        // An interrupt removes it (`fsutil::install_signal_cleanup`).
+        crate::fsutil::register_temp(&path);
         Ok(Self { path, keep: false })
     }
 }
@@ -222,6 +224,7 @@ impl Drop for TempDir {
             // Best effort: nothing else can be done about a failing cleanup.
             let _ = std::fs::remove_dir_all(&self.path);
         }
+        crate::fsutil::unregister_temp(&self.path);
     }
 }
 

@@ -341,7 +341,109 @@ pub(crate) fn read_info(dir: &Path) -> Result<GoldenInfo, GoldenError> {
     if let Some(t) = &info.thresholds {
         t.validate().map_err(|why| invalid(&path, why))?;
     }
+    check_physical(&info).map_err(|why| invalid(&path, why))?;
     Ok(info)
+}
+
+/// Largest read noise, full well, exposure and gain any sensor has: a
+/// value beyond them is a damaged or hand-edited `golden.json`, and would
+/// make every pixel "dark" (unscored) or every deviation tiny.
+const MAX_READ_NOISE_E: f64 = 1e5;
+const MAX_FULL_WELL_E: f64 = 1e9;
+const MAX_EXPOSURE_S: f64 = 1e4;
+const MAX_PLANE_GAIN: f64 = 1e12;
+
+/// Values of `golden.json` outside physical ranges (the format checks
+/// only finiteness and sign); names the key.
+fn check_physical(info: &GoldenInfo) -> Result<(), String> {
+    let n = &info.noise_model;
+    if n.read_noise_e > MAX_READ_NOISE_E || n.read_noise_e > n.full_well_e {
+        return Err(format!(
+            "noise_model.read_noise_e = {} (beyond any sensor: at most {MAX_READ_NOISE_E} e and at most full_well_e = {})",
+            n.read_noise_e, n.full_well_e
+        ));
+    }
+    if n.full_well_e > MAX_FULL_WELL_E {
+        return Err(format!(
+            "noise_model.full_well_e = {} (beyond any sensor: at most {MAX_FULL_WELL_E} e)",
+            n.full_well_e
+        ));
+    }
+    if n.exposure_s > MAX_EXPOSURE_S {
+        return Err(format!(
+            "noise_model.exposure_s = {} (at most {MAX_EXPOSURE_S} s)",
+            n.exposure_s
+        ));
+    }
+    if n.relative_floor > 1.0 {
+        return Err(format!(
+            "noise_model.relative_floor = {} (a relative standard deviation, at most 1)",
+            n.relative_floor
+        ));
+    }
+    if let Some(g) = &info.plane_gain
+        && let Some((i, bad)) = g
+            .iter()
+            .enumerate()
+            .find(|(_, v)| v.iter().any(|&x| f64::from(x) > MAX_PLANE_GAIN))
+    {
+        return Err(format!(
+            "plane_gain[{i}] = {bad:?} (at most {MAX_PLANE_GAIN})"
+        ));
+    }
+    if let Some(fit) = &info.noise_fit {
+        let f = |key: &str, v: f64, ok: bool| {
+            if ok && v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("noise_fit.{key} = {v} (out of range)"))
+            }
+        };
+        f(
+            "black_clipped_fraction",
+            fit.black_clipped_fraction,
+            (0.0..=1.0).contains(&fit.black_clipped_fraction),
+        )?;
+        f(
+            "saturation_reading",
+            fit.saturation_reading,
+            fit.saturation_reading <= 1e3,
+        )?;
+        f("max_reading", fit.max_reading, fit.max_reading >= 0.0)?;
+    }
+    if let Some(sens) = &info.sensitivity
+        && let Some((i, v)) = sens
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+    {
+        return Err(format!("sensitivity[{i}] = {v} (must be finite and >= 0)"));
+    }
+    for (i, p) in info.parts.iter().enumerate() {
+        let t = &p.golden_from_sample;
+        let checks = [
+            (
+                "valid_fraction",
+                p.valid_fraction,
+                (0.0..=1.0).contains(&p.valid_fraction),
+            ),
+            ("residual", p.residual, p.residual >= 0.0),
+            ("ncc", p.ncc, (-1.0 - 1e-9..=1.0 + 1e-9).contains(&p.ncc)),
+            ("golden_from_sample.dx_px", t.dx_px, t.dx_px.is_finite()),
+            ("golden_from_sample.dy_px", t.dy_px, t.dy_px.is_finite()),
+            (
+                "golden_from_sample.rotation_deg",
+                t.rotation_deg,
+                t.rotation_deg.abs() <= 360.0,
+            ),
+        ];
+        for (key, v, ok) in checks {
+            if !(ok && v.is_finite()) {
+                return Err(format!("parts[{i}].{key} = {v} (out of range)"));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A single-plane, single-channel f32 ABTF of `width` × `height`.

@@ -46,7 +46,7 @@ use super::planes::{
     envelope_value, max_phi_step_deg, registration_image_checked_with,
 };
 use super::select::auto_select;
-use super::verdict::{self, RuleOutcome, Verdict};
+use super::verdict::{self, Evidence, RuleOutcome, Verdict};
 use super::warp::WarpMap;
 use super::{RegisterError, RegisterOptions, RegistrationResult, Rigid, register_with_angular};
 use crate::abtf::{AbtfError, AbtfReader, MAX_CHANNELS};
@@ -136,6 +136,9 @@ pub struct CompareOptions {
     /// one applies (one channel, `score_rank` 2): for tests that check the
     /// two agree, and for measurements.
     pub reference_pass: bool,
+    /// Replace an output folder that is not a results folder of ours
+    /// (`compare --force`; see `fsutil::check_output`).
+    pub force: bool,
 }
 
 impl CompareOptions {
@@ -205,7 +208,10 @@ pub struct SituationResult {
 /// Everything `compare` found; also written to the output folder.
 #[derive(Debug, Clone)]
 pub struct CompareResult {
+    /// Pass, fail, or invalid (too little evidence, see `evidence`).
     pub verdict: Verdict,
+    /// How much of the part was scored (`inspection.min_scored_fraction`).
+    pub evidence: Evidence,
     /// Every rule with its limit and value (the failed ones decide).
     pub rules: Vec<RuleOutcome>,
     /// In order of decreasing peak score (ids 1, 2, ...).
@@ -273,6 +279,8 @@ pub enum CompareError {
     Selection(String),
     #[error("cancelled; nothing was written")]
     Cancelled,
+    #[error("{0}")]
+    Output(#[from] crate::fsutil::OutputError),
 }
 
 /// Inspect `sample` against the golden model in `golden_dir` with the
@@ -293,6 +301,13 @@ pub fn compare(
             .as_ref()
             .is_some_and(|c| c.load(Ordering::Relaxed))
     };
+
+    // 0. The output folder: ours (or --force), locked against a second
+    // writer for the whole comparison.
+    let out = output::prepare_out(out_dir, opts.force)?;
+    if let Some(note) = &out.note {
+        warnings.push(note.clone());
+    }
 
     // 1. Open and check.
     let golden = GoldenModel::open(golden_dir)?;
@@ -750,7 +765,24 @@ pub fn compare(
             unreliable.rejected_situations
         ));
     }
-    let (verdict, rules) = verdict::evaluate(&found, settings, unreliable.invalid_fraction);
+    let (mut verdict, rules) = verdict::evaluate(&found, settings, unreliable.invalid_fraction);
+    let evidence = verdict::evidence(
+        pixels as u64,
+        pixels as u64 - unreliable.unscored_px,
+        unreliable.scored,
+        unreliable.total,
+        settings.min_scored_fraction,
+        &[
+            ("too dark", unreliable.dark),
+            ("saturated", unreliable.saturated),
+            ("outside the sample", unreliable.outside),
+            ("not finite", unreliable.non_finite),
+            ("in situations of implausible gain", unreliable.rejected),
+        ],
+    );
+    if !evidence.valid {
+        verdict = Verdict::Invalid;
+    }
     let anomaly = ImageF32 {
         width,
         height,
@@ -759,6 +791,7 @@ pub fn compare(
     };
     let mut result = CompareResult {
         verdict,
+        evidence,
         rules,
         defects: found,
         registration,
@@ -771,7 +804,7 @@ pub fn compare(
         azimuth,
         selection: situations_summary,
         warnings,
-        out_dir: out_dir.to_path_buf(),
+        out_dir: out.path.clone(),
     };
     if cancelled() {
         return Err(CompareError::Cancelled);
@@ -791,7 +824,7 @@ pub fn compare(
     };
     // Timings are final except for writing, which is measured around it.
     result.timings.total_s = t_start.elapsed().as_secs_f64();
-    output::write_results(out_dir, &result, &ctx, t)?;
+    output::write_results(&out, &result, &ctx, t)?;
     result.timings.write_s = t.elapsed().as_secs_f64();
     result.timings.total_s = t_start.elapsed().as_secs_f64();
     Ok(result)

@@ -6,11 +6,21 @@
 //! `defects/<id>.csv`, each defect's angular response. All images are in the
 //! golden ABTF frame.
 //!
-//! Every file is written to a temporary name beside its target and renamed
-//! into place, so a reader never sees a half-written file; the response
-//! folder is replaced as a whole (a rerun with fewer defects leaves no stale
-//! `defects/<id>.csv`). `summary.json` is written last: when it is there
-//! and says `defect_count = n`, the other files of the same run are too.
+//! The folder is written whole into a temporary sibling
+//! (`.NAME.tmp-PID-N`) and swapped in with one rename (an atomic exchange
+//! when an older results folder is there), so a reader, a crash, a full
+//! disk or a kill never leaves files of two runs side by side: the folder
+//! is the old one or the new one. An advisory lock (`.NAME.lock` beside it,
+//! [`crate::fsutil::OutputLock`]) keeps two writers apart for the whole
+//! comparison. Each run has a run id, in `summary.json` (`run_id`) and in
+//! `run.json`, the folder's marker and manifest: size and CRC-32 of every
+//! file of the run, which `report` checks ([`verify_run`]) before it
+//! believes the folder. (The CSV headers are fixed by the contract, so the
+//! run id of a CSV is its entry in the manifest.)
+//!
+//! The output path must be missing, an empty folder or a results folder of
+//! ours (`run.json`, or an older folder holding only our files), else it is
+//! refused, naming what is in it, unless `--force` ([`prepare_out`]).
 
 use super::compare::{CompareError, CompareResult};
 use super::defects::{self, DefectClass};
@@ -56,6 +66,20 @@ pub const RESPONSE_HEADER: [&str; 7] = [
     "scored_px",
     "over_low_px",
 ];
+/// The marker and manifest of a results folder.
+pub const RUN_FILE: &str = "run.json";
+/// `format` of [`RUN_FILE`].
+pub const RUN_FORMAT: &str = "abtf-inspect-results-run";
+/// Every name a results folder of ours holds.
+pub const RESULT_NAMES: [&str; 7] = [
+    "summary.json",
+    "defects.csv",
+    "situations.csv",
+    "anomaly.png",
+    "mask.png",
+    "defects",
+    RUN_FILE,
+];
 /// `format` and `version` of `summary.json`.
 pub const SUMMARY_FORMAT: &str = "abtf-inspect-results";
 pub const SUMMARY_VERSION: u32 = 1;
@@ -84,13 +108,104 @@ fn io_err(path: &Path, source: std::io::Error) -> CompareError {
     }
 }
 
-fn temp_name(target: &Path) -> PathBuf {
-    crate::fsutil::temp_sibling(target)
+/// A fresh run id: UTC time, process and 32 random bits.
+pub fn new_run_id() -> String {
+    format!(
+        "{}-{}-{:08x}",
+        chrono::Utc::now().format("%Y%m%dT%H%M%S%.6fZ"),
+        std::process::id(),
+        rand::random::<u32>()
+    )
 }
 
-/// Write `bytes` to `path` through a temporary file and a rename.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CompareError> {
-    crate::fsutil::write_atomic(path, bytes).map_err(|e| io_err(path, e))
+/// `Ok` when `dir` (not empty) is a results folder of ours: it has our
+/// `run.json`, or (written before `run.json` existed) our `summary.json`
+/// and nothing but our files. `Err` says what else is in it.
+pub fn is_results_folder(dir: &Path) -> Result<(), String> {
+    let run = dir.join(RUN_FILE);
+    if let Ok(text) = read_small(&run)
+        && serde_json::from_slice::<Value>(&text)
+            .ok()
+            .and_then(|v| v.get("format").and_then(Value::as_str).map(str::to_owned))
+            .as_deref()
+            == Some(RUN_FORMAT)
+    {
+        return Ok(());
+    }
+    let ours_summary = read_small(&dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_slice::<Value>(&t).ok())
+        .is_some_and(|v| v.get("format").and_then(Value::as_str) == Some(SUMMARY_FORMAT));
+    let entries = std::fs::read_dir(dir).map_err(|e| format!("cannot be read: {e}"))?;
+    let mut foreign: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !RESULT_NAMES.contains(&n.as_str()))
+        .collect();
+    foreign.sort();
+    if ours_summary && foreign.is_empty() {
+        return Ok(());
+    }
+    let shown: Vec<String> = foreign.iter().take(3).map(|n| format!("{n:?}")).collect();
+    Err(if foreign.is_empty() {
+        format!(
+            "is not a results folder of compare (no {RUN_FILE}, and its summary.json is not ours)"
+        )
+    } else {
+        format!(
+            "is not a results folder of compare (no {RUN_FILE}) and holds {}{}",
+            shown.join(", "),
+            if foreign.len() > 3 {
+                format!(" and {} more", foreign.len() - 3)
+            } else {
+                String::new()
+            }
+        )
+    })
+}
+
+/// At most 16 MiB of a regular file (the files of a results folder are
+/// small; a device or a FIFO is refused, never read without bound).
+fn read_small(path: &Path) -> std::io::Result<Vec<u8>> {
+    crate::fsutil::read_bounded(path, 16 << 20)
+}
+
+/// The output folder of a comparison, checked and locked.
+#[derive(Debug)]
+pub struct PreparedOut {
+    /// Where the results go (a symbolic link resolved).
+    pub path: PathBuf,
+    /// Said when the given path was a symbolic link.
+    pub note: Option<String>,
+    /// Stale temporaries of earlier, killed runs that were removed.
+    pub swept: Vec<PathBuf>,
+    _lock: crate::fsutil::OutputLock,
+}
+
+/// Check `out_dir` against the output rules (missing, empty, or a results
+/// folder of ours; anything else only with `force`), take its lock and
+/// sweep stale temporaries of killed runs.
+pub fn prepare_out(out_dir: &Path, force: bool) -> Result<PreparedOut, CompareError> {
+    use crate::fsutil::{OutputKind, OutputLock, check_output, parent_of, sweep_stale};
+    let o = check_output(out_dir, OutputKind::Folder, force, &is_results_folder)?;
+    let parent = parent_of(&o.path);
+    std::fs::create_dir_all(parent).map_err(|e| io_err(parent, e))?;
+    let lock = OutputLock::acquire(&o.path)?;
+    // Checked again under the lock: another writer may have been between.
+    let o2 = check_output(&o.path, OutputKind::Folder, force, &is_results_folder)?;
+    let swept = sweep_stale(&o2.path);
+    Ok(PreparedOut {
+        path: o2.path,
+        note: o.note,
+        swept,
+        _lock: lock,
+    })
+}
+
+/// A file of the run: its name in the folder and its bytes.
+struct RunFile {
+    name: String,
+    bytes: Vec<u8>,
 }
 
 fn csv_bytes(
@@ -154,46 +269,37 @@ pub fn anomaly_values(scores: &[f32], scale: f64) -> (Vec<u16>, usize) {
     (v, clamped)
 }
 
-/// Write every result file into `out_dir` (created if missing);
-/// `write_start` is when writing began (for the timings in the summary).
+/// Write every result file of the run into a temporary sibling of the
+/// prepared folder and swap it in; `write_start` is when writing began (for
+/// the timings in the summary).
 pub fn write_results(
-    out_dir: &Path,
+    out: &PreparedOut,
     r: &CompareResult,
     ctx: &SummaryContext<'_>,
     write_start: Instant,
 ) -> Result<(), CompareError> {
-    std::fs::create_dir_all(out_dir).map_err(|e| io_err(out_dir, e))?;
+    let out_dir = out.path.as_path();
+    let run_id = new_run_id();
+    let mut files: Vec<RunFile> = Vec::new();
 
-    // Angular responses: a fresh folder swapped in as a whole.
-    let resp_dir = out_dir.join("defects");
-    let tmp_dir = temp_name(&resp_dir);
-    std::fs::create_dir(&tmp_dir).map_err(|e| io_err(&tmp_dir, e))?;
-    let written = (|| {
-        for d in &r.defects {
-            let path = tmp_dir.join(format!("{}.csv", d.id));
-            let rows = d.response.iter().map(|s| {
-                vec![
-                    num(s.theta_deg, 6),
-                    num(s.phi_deg, 6),
-                    num(f64::from(s.mean_z), 4),
-                    num(f64::from(s.mean_abs_z), 4),
-                    num(f64::from(s.dipole_z), 4),
-                    s.scored_px.to_string(),
-                    s.over_low_px.to_string(),
-                ]
-            });
-            let bytes = csv_bytes(&path, &RESPONSE_HEADER, rows)?;
-            std::fs::write(&path, bytes).map_err(|e| io_err(&path, e))?;
-        }
-        if resp_dir.is_dir() {
-            std::fs::remove_dir_all(&resp_dir).map_err(|e| io_err(&resp_dir, e))?;
-        }
-        std::fs::rename(&tmp_dir, &resp_dir).map_err(|e| io_err(&resp_dir, e))
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_dir_all(&tmp_dir);
+    // Angular responses.
+    for d in &r.defects {
+        let name = format!("defects/{}.csv", d.id);
+        let path = out_dir.join(&name);
+        let rows = d.response.iter().map(|s| {
+            vec![
+                num(s.theta_deg, 6),
+                num(s.phi_deg, 6),
+                num(f64::from(s.mean_z), 4),
+                num(f64::from(s.mean_abs_z), 4),
+                num(f64::from(s.dipole_z), 4),
+                s.scored_px.to_string(),
+                s.over_low_px.to_string(),
+            ]
+        });
+        let bytes = csv_bytes(&path, &RESPONSE_HEADER, rows)?;
+        files.push(RunFile { name, bytes });
     }
-    written?;
 
     let path = out_dir.join("defects.csv");
     let rows = r.defects.iter().map(|d| {
@@ -214,7 +320,10 @@ pub fn write_results(
             d.class.name().to_string(),
         ]
     });
-    write_atomic(&path, &csv_bytes(&path, &DEFECTS_HEADER, rows)?)?;
+    files.push(RunFile {
+        name: "defects.csv".into(),
+        bytes: csv_bytes(&path, &DEFECTS_HEADER, rows)?,
+    });
 
     let path = out_dir.join("situations.csv");
     let rows = r.situations.iter().map(|s| {
@@ -226,7 +335,10 @@ pub fn write_results(
             s.score.defect_px.to_string(),
         ]
     });
-    write_atomic(&path, &csv_bytes(&path, &SITUATIONS_HEADER, rows)?)?;
+    files.push(RunFile {
+        name: "situations.csv".into(),
+        bytes: csv_bytes(&path, &SITUATIONS_HEADER, rows)?,
+    });
 
     let (w, h) = (r.anomaly.width, r.anomaly.height);
     let (values, clamped) = anomaly_values(&r.anomaly.data, r.anomaly_scale);
@@ -237,24 +349,152 @@ pub fn write_results(
             message: format!("{w}x{h} does not match the score map"),
         },
     )?;
-    write_atomic(
-        &path,
-        &png_bytes(&path, image::DynamicImage::ImageLuma16(img))?,
-    )?;
+    files.push(RunFile {
+        name: "anomaly.png".into(),
+        bytes: png_bytes(&path, image::DynamicImage::ImageLuma16(img))?,
+    });
     let path = out_dir.join("mask.png");
-    write_atomic(
-        &path,
-        &png_bytes(&path, image::DynamicImage::ImageLuma8(r.mask.clone()))?,
-    )?;
+    files.push(RunFile {
+        name: "mask.png".into(),
+        bytes: png_bytes(&path, image::DynamicImage::ImageLuma8(r.mask.clone()))?,
+    });
 
     let path = out_dir.join("summary.json");
     let mut timings = r.timings;
     timings.write_s = write_start.elapsed().as_secs_f64();
     timings.total_s += timings.write_s;
-    let summary = summary_json(r, ctx, clamped, &timings);
+    let mut summary = summary_json(r, ctx, clamped, &timings);
+    summary["run_id"] = json!(run_id);
     let text = serde_json::to_string_pretty(&summary)
         .map_err(|e| io_err(&path, std::io::Error::other(e)))?;
-    write_atomic(&path, format!("{text}\n").as_bytes())
+    files.push(RunFile {
+        name: "summary.json".into(),
+        bytes: format!("{text}\n").into_bytes(),
+    });
+
+    // The manifest, last.
+    let manifest = json!({
+        "format": RUN_FORMAT,
+        "version": 1,
+        "run_id": run_id,
+        "created_utc": chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+        "files": files.iter().map(|f| json!({
+            "name": f.name,
+            "bytes": f.bytes.len(),
+            "crc32": format!("{:08x}", crc32fast::hash(&f.bytes)),
+        })).collect::<Vec<_>>(),
+    });
+    let text = serde_json::to_string_pretty(&manifest)
+        .map_err(|e| io_err(&out_dir.join(RUN_FILE), std::io::Error::other(e)))?;
+    files.push(RunFile {
+        name: RUN_FILE.into(),
+        bytes: format!("{text}\n").into_bytes(),
+    });
+
+    let mut tmp = crate::fsutil::TempDir::beside(out_dir).map_err(|e| io_err(out_dir, e))?;
+    let defects_dir = tmp.path().join("defects");
+    std::fs::create_dir(&defects_dir).map_err(|e| io_err(&defects_dir, e))?;
+    for f in &files {
+        let p = tmp.path().join(&f.name);
+        crate::fsutil::write_synced(&p, &f.bytes).map_err(|e| io_err(&p, e))?;
+    }
+    crate::fsutil::sync_dir(&defects_dir).map_err(|e| io_err(&defects_dir, e))?;
+    crate::fsutil::commit_dir(&mut tmp, out_dir).map_err(|e| io_err(out_dir, e))
+}
+
+/// What [`verify_run`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunCheck {
+    /// Every file of the manifest is there as written; the run id.
+    Whole(String),
+    /// A folder written before run ids (no `run.json`, no `run_id`):
+    /// nothing to check it by.
+    Unversioned,
+}
+
+/// Check that the files of the results folder `dir` belong to one run:
+/// `summary.json`'s `run_id` is the manifest's, and every file the
+/// manifest lists has its size and CRC-32. `Err` names the first file that
+/// does not belong.
+pub fn verify_run(dir: &Path) -> Result<RunCheck, String> {
+    let summary_path = dir.join("summary.json");
+    let summary =
+        read_small(&summary_path).map_err(|e| format!("{}: {e}", summary_path.display()))?;
+    let summary: Value = serde_json::from_slice(&summary)
+        .map_err(|e| format!("{}: invalid json: {e}", summary_path.display()))?;
+    let summary_run = summary.get("run_id").and_then(Value::as_str);
+    let run_path = dir.join(RUN_FILE);
+    let manifest = match read_small(&run_path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return match summary_run {
+                None => Ok(RunCheck::Unversioned),
+                Some(id) => Err(format!(
+                    "{}: missing, but summary.json belongs to run {id}: the folder mixes runs",
+                    run_path.display()
+                )),
+            };
+        }
+        Err(e) => return Err(format!("{}: {e}", run_path.display())),
+    };
+    let manifest: Value = serde_json::from_slice(&manifest)
+        .map_err(|e| format!("{}: invalid json: {e}", run_path.display()))?;
+    if manifest.get("format").and_then(Value::as_str) != Some(RUN_FORMAT) {
+        return Err(format!(
+            "{}: not a results manifest (format is not {RUN_FORMAT:?})",
+            run_path.display()
+        ));
+    }
+    let run = manifest
+        .get("run_id")
+        .and_then(Value::as_str)
+        .ok_or_else(|| format!("{}: no run_id", run_path.display()))?;
+    if summary_run != Some(run) {
+        return Err(format!(
+            "{}: from run {}, but {} lists run {run}: the folder mixes runs",
+            summary_path.display(),
+            summary_run.unwrap_or("(none)"),
+            run_path.display()
+        ));
+    }
+    let listed = manifest
+        .get("files")
+        .and_then(Value::as_array)
+        .ok_or_else(|| format!("{}: no file list", run_path.display()))?;
+    for f in listed {
+        let name = f.get("name").and_then(Value::as_str).unwrap_or("");
+        // Names stay inside the folder.
+        if name.is_empty()
+            || Path::new(name).is_absolute()
+            || Path::new(name)
+                .components()
+                .any(|c| !matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(format!("{}: bad file name {name:?}", run_path.display()));
+        }
+        let path = dir.join(name);
+        let bytes = read_small(&path).map_err(|e| {
+            format!(
+                "{}: {e}, but run {run} ({}) wrote it: the folder mixes runs",
+                path.display(),
+                RUN_FILE
+            )
+        })?;
+        let want_len = f.get("bytes").and_then(Value::as_u64);
+        let want_crc = f.get("crc32").and_then(Value::as_str);
+        let crc = format!("{:08x}", crc32fast::hash(&bytes));
+        if want_len != Some(bytes.len() as u64) || want_crc != Some(crc.as_str()) {
+            return Err(format!(
+                "{}: not the file run {run} wrote ({} lists {} bytes, CRC-32 {}; it has {} bytes, CRC-32 {crc}): the folder mixes runs",
+                path.display(),
+                RUN_FILE,
+                want_len.map_or("?".into(), |n| n.to_string()),
+                want_crc.unwrap_or("?"),
+                bytes.len()
+            ));
+        }
+    }
+    Ok(RunCheck::Whole(run.to_string()))
 }
 
 fn summary_json(
@@ -300,7 +540,10 @@ fn summary_json(
         "format": SUMMARY_FORMAT,
         "version": SUMMARY_VERSION,
         "created_utc": chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
-        "verdict": r.verdict.name(),
+        "verdict": r.verdict.contract_name(),
+        "verdict_status": if r.verdict == super::verdict::Verdict::Invalid { "invalid" } else { "valid" },
+        "invalid_cause": r.evidence.cause,
+        "evidence": r.evidence,
         "defect_count": r.defects.len(),
         "failed_rules": r.rules.iter().filter(|x| !x.passed).map(|x| x.rule.clone()).collect::<Vec<_>>(),
         "rules": r.rules,
@@ -354,6 +597,7 @@ fn summary_json(
             "max_defect_area_mm2": i.max_defect_area_mm2,
             "max_count_per_class": limits,
             "max_invalid_fraction": i.max_invalid_fraction,
+            "min_scored_fraction": i.min_scored_fraction,
         },
         "classification": {
             "scratch_min_elongation": defects::SCRATCH_MIN_ELONGATION,

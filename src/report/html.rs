@@ -288,6 +288,7 @@ pub fn page(
         folder.part_id.clone()
     };
     let pass = folder.verdict == "pass";
+    let invalid = folder.verdict == "invalid";
     let mut o = String::with_capacity(64 * 1024);
     let _ = write!(
         o,
@@ -329,11 +330,22 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
         o,
         "<header class=\"banner {}\" id=\"verdict\"><div class=\"verdict\">{}</div><div><div class=\"part\">Part <b>{}</b></div><div>{} defect{}{}</div></div></header>",
         if pass { "pass" } else { "fail" },
-        if pass { "PASS" } else { "FAIL" },
+        if pass {
+            "PASS"
+        } else if invalid {
+            "INVALID"
+        } else {
+            "FAIL"
+        },
         esc(&part),
         folder.defect_count,
         if folder.defect_count == 1 { "" } else { "s" },
-        if failed.is_empty() {
+        if invalid {
+            format!(
+                " — no verdict: {}",
+                esc(folder.summary_str("/invalid_cause"))
+            )
+        } else if failed.is_empty() {
             String::new()
         } else {
             format!(" — failed rules: {}", failed.join(", "))

@@ -139,8 +139,32 @@ fn str_at<'a>(v: &'a Value, ptr: &str) -> Option<&'a str> {
 }
 
 impl CompareFolder {
-    /// Read the results folder `dir`.
+    /// Read the results folder `dir`, refusing one whose files come from
+    /// different runs (`inspect::output::verify_run`, checked before and
+    /// after reading, so a folder swapped in meanwhile is noticed too).
     pub fn read(dir: &Path) -> Result<Self, ReportError> {
+        use crate::inspect::output::{RunCheck, verify_run};
+        let mixed = |message: String| ReportError::Data {
+            path: dir.to_path_buf(),
+            message,
+        };
+        let before = verify_run(dir).map_err(mixed)?;
+        let mut folder = Self::read_files(dir)?;
+        let after = verify_run(dir).map_err(mixed)?;
+        if before != after {
+            return Err(mixed(format!(
+                "replaced by another run while it was read ({before:?}, then {after:?}); run the report again"
+            )));
+        }
+        if before == RunCheck::Unversioned {
+            folder.warnings.push(
+                "the results folder was written before run ids (no run.json): cannot check that its files belong to one run".into(),
+            );
+        }
+        Ok(folder)
+    }
+
+    fn read_files(dir: &Path) -> Result<Self, ReportError> {
         let path = dir.join("summary.json");
         let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
         let summary: Value = serde_json::from_str(&text).map_err(|e| ReportError::Json {
@@ -155,7 +179,13 @@ impl CompareFolder {
         if verdict != "pass" && verdict != "fail" {
             return Err(key("verdict"));
         }
-        let verdict = verdict.to_string();
+        // An invalid run (too little scored for a verdict) is written as
+        // "fail" for the contract and says so in `verdict_status`.
+        let verdict = if str_at(&summary, "/verdict_status") == Some("invalid") {
+            "invalid".to_string()
+        } else {
+            verdict.to_string()
+        };
         let defect_count = summary
             .get("defect_count")
             .and_then(Value::as_u64)

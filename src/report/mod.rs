@@ -44,6 +44,9 @@ pub struct ReportArgs {
     /// Report folder (default: reports/<UTC time>_<part id>/).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Replace --out even when it is not a report folder.
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// What can stop a report from being written.
@@ -68,6 +71,8 @@ pub enum ReportError {
     Data { path: PathBuf, message: String },
     #[error("cannot lock the report index {path}: {message}")]
     Lock { path: PathBuf, message: String },
+    #[error("{0}")]
+    Output(#[from] crate::fsutil::OutputError),
 }
 
 pub(crate) fn io_err(path: &Path, source: std::io::Error) -> ReportError {
@@ -91,6 +96,8 @@ pub struct ReportOptions {
     pub overview_lights: usize,
     /// Edge of a defect thumbnail, in pixels of the displayed image.
     pub thumbnail_px: u32,
+    /// Replace an output folder that is not a report (`report --force`).
+    pub force: bool,
 }
 
 impl Default for ReportOptions {
@@ -101,6 +108,7 @@ impl Default for ReportOptions {
             viewer: ViewerOptions::default(),
             overview_lights: 4,
             thumbnail_px: 96,
+            force: false,
         }
     }
 }
@@ -185,8 +193,6 @@ pub fn default_report_dir(
     ))
 }
 
-pub(crate) use crate::fsutil::temp_sibling;
-
 /// Write `bytes` to `path` through a temporary file and a rename.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
     crate::fsutil::write_atomic(path, bytes).map_err(|e| io_err(path, e))
@@ -252,17 +258,33 @@ pub fn write_report(
         read_s: t0.elapsed().as_secs_f64(),
         ..Default::default()
     };
-    let dir = choose_dir(out_dir, opts, &folder.part_id, now);
-    if dir.exists() && !dir.join("report.json").is_file() {
-        let empty = std::fs::read_dir(&dir)
-            .map(|mut r| r.next().is_none())
-            .unwrap_or(false);
-        if !empty {
-            return Err(ReportError::NotAReport { path: dir });
+    let given = choose_dir(out_dir, opts, &folder.part_id, now);
+    // The output rules: missing, empty or a report folder (report.json);
+    // a symbolic link is resolved (the linked report is the one replaced).
+    let is_report = |d: &Path| {
+        if d.join("report.json").is_file() {
+            Ok(())
+        } else {
+            Err("is not a report folder (no report.json)".to_string())
         }
-    }
+    };
+    let o = crate::fsutil::check_output(
+        &given,
+        crate::fsutil::OutputKind::Folder,
+        opts.force,
+        &is_report,
+    )?;
+    let dir = o.path;
+    let mut notes: Vec<String> = o.note.into_iter().collect();
     if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| io_err(parent, e))?;
+    }
+    let _lock = crate::fsutil::OutputLock::acquire(&dir)?;
+    for p in crate::fsutil::sweep_stale(&dir) {
+        notes.push(format!(
+            "removed {}, left by an interrupted run",
+            p.display()
+        ));
     }
     let index_dir = match &opts.index_dir {
         Some(d) => d.clone(),
@@ -280,24 +302,14 @@ pub fn write_report(
         .count()
         == 2;
     let batch_link = index_is_parent.then_some("../index.html");
-    let tmp = temp_sibling(&dir);
-    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
-    let built = html::build_report(&folder, &tmp, batch_link, opts, now, &mut timings);
-    let mut warnings = match built {
-        Ok(w) => w,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
-    };
-    // Swap the finished folder in (an old report or an empty folder goes).
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
-    }
-    if let Err(e) = std::fs::rename(&tmp, &dir) {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(io_err(&dir, e));
-    }
+    let mut tmp = crate::fsutil::TempDir::beside(&dir).map_err(|e| io_err(&dir, e))?;
+    let mut warnings =
+        html::build_report(&folder, tmp.path(), batch_link, opts, now, &mut timings)?;
+    warnings.splice(0..0, notes);
+    // Swap the finished folder in with one rename (an old report or an
+    // empty folder goes).
+    crate::fsutil::commit_dir(&mut tmp, &dir).map_err(|e| io_err(&dir, e))?;
+    drop(tmp);
 
     let t_index = Instant::now();
     let entry = index::IndexEntry {
@@ -334,7 +346,10 @@ pub fn run_cli(args: &ReportArgs) -> Result<ReportOutcome, ReportError> {
     let r = write_report(
         &args.compare,
         args.out.as_deref(),
-        &ReportOptions::default(),
+        &ReportOptions {
+            force: args.force,
+            ..ReportOptions::default()
+        },
     )?;
     println!(
         "report {}: {} ({} defects), {:.1} MiB in {:.2} s",

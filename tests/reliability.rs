@@ -1,0 +1,491 @@
+//! Issue 15: no verdict without evidence, no half-written result, nothing
+//! replaced that is not ours. The real binary on quick-sized virtual parts
+//! (80 situations, 128² px): results folders swapped in whole with a run id,
+//! a lock between two writers, the output-path rules, the evidence rule, and
+//! golden.json values out of physical range.
+
+mod common;
+
+use abtf_inspect::abtf::{AbtfReader, SampleType, write_abtf};
+use abtf_inspect::fsutil::OutputLock;
+use abtf_inspect::profile::Profile;
+use common::check_results;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+struct Fixture {
+    /// Holds the parts and the model for the test binary's lifetime.
+    _dir: tempfile::TempDir,
+    profile: Profile,
+    profile_file: PathBuf,
+    golden: PathBuf,
+    good: PathBuf,
+    bad: PathBuf,
+}
+
+static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+
+fn fixture() -> &'static Fixture {
+    FIXTURE.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let profile = common::quick_identical_parts();
+        let profile_file = common::quick_identical_parts_file(dir.path());
+        let golden = common::golden_of_good_parts(dir.path(), &profile, 2, 500);
+        let good = common::scan_virtual(dir.path(), &profile, "fine", "fine", 520, &[]);
+        let bad = common::scan_virtual(
+            dir.path(),
+            &profile,
+            "bad",
+            "bad",
+            521,
+            &["dent:x=64,y=64,radius=8"],
+        );
+        Fixture {
+            _dir: dir,
+            profile,
+            profile_file,
+            golden,
+            good,
+            bad,
+        }
+    })
+}
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_abtf-inspect"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run abtf-inspect")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Runs, expects exit status 2 and a message containing every needle.
+fn fails(args: &[&str], needles: &[&str]) -> String {
+    let o = run(args);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{args:?} should exit 2:\n{t}");
+    for n in needles {
+        assert!(t.contains(n), "{args:?}: message should name {n:?}:\n{t}");
+    }
+    assert!(!t.contains("panicked"), "{args:?} panicked:\n{t}");
+    t
+}
+
+fn compare_into(sample: &Path, out: &Path, extra: &[&str]) -> Output {
+    let f = fixture();
+    let mut args = vec![
+        "compare",
+        "--golden",
+        s(&f.golden),
+        "--sample",
+        s(sample),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Names in `dir` (sorted).
+fn names(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn results_are_swapped_in_whole_and_report_refuses_a_mixed_folder() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let r = root.path().join("R");
+    let o = compare_into(&f.bad, &r, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    check_results(&r, 1);
+    let first_defects = std::fs::read(r.join("defects.csv")).unwrap();
+    let first_run = json(&r.join("summary.json"))["run_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(json(&r.join("run.json"))["run_id"], first_run.as_str());
+    assert!(r.join("defects/1.csv").is_file());
+
+    // The good part into the same folder: a new run, whole; no response
+    // file of the old run, no temporary or lock left beside it.
+    let o = compare_into(&f.good, &r, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    check_results(&r, 0);
+    let second_run = json(&r.join("summary.json"))["run_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_ne!(first_run, second_run);
+    assert!(names(&r.join("defects")).is_empty());
+    assert_eq!(names(root.path()), ["R"]);
+    let ok = run(&[
+        "report",
+        "--compare",
+        s(&r),
+        "--out",
+        s(&root.path().join("rep")),
+    ]);
+    assert!(ok.status.success(), "{}", text(&ok));
+
+    // A file of the first run beside the second run's summary (what a kill
+    // between two renames used to leave): the report refuses to publish it.
+    std::fs::write(r.join("defects.csv"), &first_defects).unwrap();
+    fails(
+        &[
+            "report",
+            "--compare",
+            s(&r),
+            "--out",
+            s(&root.path().join("rep2")),
+        ],
+        &["defects.csv", "mixes runs"],
+    );
+    assert!(!root.path().join("rep2").exists());
+    // A summary from another run than the manifest.
+    let mut summary = json(&r.join("summary.json"));
+    summary["run_id"] = serde_json::json!(first_run);
+    std::fs::write(r.join("summary.json"), summary.to_string()).unwrap();
+    fails(
+        &[
+            "report",
+            "--compare",
+            s(&r),
+            "--out",
+            s(&root.path().join("rep2")),
+        ],
+        &["summary.json", "mixes runs"],
+    );
+}
+
+#[test]
+fn a_second_writer_is_refused_naming_the_lock() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let r = root.path().join("R");
+    let lock = OutputLock::acquire(&r).unwrap();
+    let o = compare_into(&f.good, &r, &[]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(
+        t.contains(".R.lock") && t.contains("another process"),
+        "{t}"
+    );
+    assert!(!r.exists(), "nothing written while locked");
+    drop(lock);
+    let o = compare_into(&f.good, &r, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+}
+
+#[test]
+fn a_user_folder_is_not_replaced_without_force() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let p = root.path().join("P");
+    std::fs::create_dir_all(p.join("defects")).unwrap();
+    std::fs::write(p.join("defects/mine.txt"), b"keep").unwrap();
+    std::fs::write(p.join("summary.json"), b"{\"mine\": true}").unwrap();
+    std::fs::write(p.join("notes.txt"), b"keep").unwrap();
+    let t = fails(
+        &[
+            "compare",
+            "--golden",
+            s(&f.golden),
+            "--sample",
+            s(&f.good),
+            "--out",
+            s(&p),
+        ],
+        &["notes.txt", "--force"],
+    );
+    assert!(t.contains(s(&p)), "{t}");
+    assert_eq!(
+        std::fs::read(p.join("summary.json")).unwrap(),
+        b"{\"mine\": true}"
+    );
+    assert!(p.join("defects/mine.txt").is_file());
+    // A regular file is no folder either.
+    let file = root.path().join("file");
+    std::fs::write(&file, b"x").unwrap();
+    fails(
+        &[
+            "compare",
+            "--golden",
+            s(&f.golden),
+            "--sample",
+            s(&f.good),
+            "--out",
+            s(&file),
+        ],
+        &["not a folder"],
+    );
+    // --force replaces it, whole.
+    let o = compare_into(&f.good, &p, &["--force"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    check_results(&p, 0);
+    assert!(!p.join("notes.txt").exists() && !p.join("defects/mine.txt").exists());
+}
+
+#[cfg(unix)]
+#[test]
+fn symlinked_outputs_are_resolved_and_said() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    // compare --out LINK writes the linked folder and keeps the link.
+    let real = root.path().join("real");
+    let link = root.path().join("link");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    std::fs::create_dir(&real).unwrap();
+    let o = compare_into(&f.good, &link, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("symbolic link"), "{}", text(&o));
+    assert!(
+        std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    check_results(&real, 0);
+
+    // golden --extend --out LINK extends the linked model.
+    let model = root.path().join("model");
+    let o = run(&["golden", "--out", s(&model), s(&f.good)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let glink = root.path().join("glink");
+    std::os::unix::fs::symlink(&model, &glink).unwrap();
+    let o = run(&["golden", "--extend", "--out", s(&glink), s(&f.bad)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("symbolic link"), "{}", text(&o));
+    assert!(
+        std::fs::symlink_metadata(&glink)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    assert_eq!(json(&model.join("golden.json"))["part_count"], 2);
+
+    // scan --out LINK writes the linked file; a dangling link is refused.
+    let abtf = root.path().join("part.abtf");
+    std::fs::write(&abtf, b"old").unwrap();
+    let alink = root.path().join("alink.abtf");
+    std::os::unix::fs::symlink(&abtf, &alink).unwrap();
+    let prof = s(&f.profile_file);
+    let o = run(&["scan", "--profile", prof, "--part", "L", "--out", s(&alink)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        std::fs::symlink_metadata(&alink)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    AbtfReader::open(&abtf).expect("the linked file is the new ABTF");
+    let dangling = root.path().join("dangling.abtf");
+    std::os::unix::fs::symlink(root.path().join("nowhere/x.abtf"), &dangling).unwrap();
+    fails(
+        &[
+            "scan",
+            "--profile",
+            prof,
+            "--part",
+            "L",
+            "--out",
+            s(&dangling),
+        ],
+        &["does not exist", "dangling.abtf"],
+    );
+}
+
+#[cfg(unix)]
+#[test]
+fn device_nodes_and_folders_are_not_scan_outputs() {
+    let f = fixture();
+    let prof = s(&f.profile_file);
+    fails(
+        &[
+            "scan",
+            "--profile",
+            prof,
+            "--part",
+            "D",
+            "--out",
+            "/dev/null",
+        ],
+        &["/dev/null", "character device", "--force"],
+    );
+    use std::os::unix::fs::FileTypeExt;
+    assert!(
+        std::fs::metadata("/dev/null")
+            .unwrap()
+            .file_type()
+            .is_char_device()
+    );
+    let root = tempfile::tempdir().unwrap();
+    fails(
+        &[
+            "scan",
+            "--profile",
+            prof,
+            "--part",
+            "D",
+            "--out",
+            s(root.path()),
+        ],
+        &["is a folder"],
+    );
+    // The report refuses a folder of someone else's, and a file.
+    let file = root.path().join("f");
+    std::fs::write(&file, b"x").unwrap();
+    let cmp = root.path().join("cmp");
+    let o = compare_into(&f.good, &cmp, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    fails(
+        &["report", "--compare", s(&cmp), "--out", s(&file)],
+        &["not a folder"],
+    );
+    assert_eq!(std::fs::read(&file).unwrap(), b"x");
+}
+
+/// A copy of `src` with every stored value × `factor` (f32).
+fn dimmed(src: &Path, dst: &Path, factor: f32) {
+    let r = AbtfReader::open(src).unwrap();
+    let mut h = r.header().clone();
+    h.sample_type = SampleType::F32;
+    let planes: Vec<Vec<f32>> = (0..r.plane_count())
+        .map(|i| r.plane_f32(i).unwrap().iter().map(|v| v * factor).collect())
+        .collect();
+    write_abtf(dst, h, &planes).unwrap();
+}
+
+#[test]
+fn too_little_evidence_is_no_verdict() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let p = |n: &str| root.path().join(n);
+    // A model of dimmed parts and a dimmed damaged part: every pixel is
+    // below the dark limit, nothing is scored.
+    for (k, seed) in [(0, 530u64), (1, 531)] {
+        let part = common::scan_virtual(root.path(), &f.profile, "g", &format!("g{k}"), seed, &[]);
+        dimmed(&part, &p(&format!("dim{k}.abtf")), 1e-4);
+    }
+    dimmed(&f.bad, &p("dimbad.abtf"), 1e-4);
+    let o = run(&[
+        "golden",
+        "--out",
+        s(&p("gdim")),
+        s(&p("dim0.abtf")),
+        s(&p("dim1.abtf")),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = p("cmp");
+    let t = fails(
+        &[
+            "compare",
+            "--golden",
+            s(&p("gdim")),
+            "--sample",
+            s(&p("dimbad.abtf")),
+            "--out",
+            s(&out),
+        ],
+        &["no verdict", "inspection.min_scored_fraction", "too dark"],
+    );
+    assert!(!t.contains("PASS"), "{t}");
+    // The folder says so: contract verdict "fail" (never accepted), status
+    // invalid, and the report shows it.
+    let summary = json(&out.join("summary.json"));
+    assert_eq!(summary["verdict"], "fail");
+    assert_eq!(summary["verdict_status"], "invalid");
+    assert_eq!(summary["evidence"]["valid"], false);
+    assert!(summary["evidence"]["scored_fraction"].as_f64().unwrap() < 0.5);
+    check_results(&out, 1);
+    let rep = p("rep");
+    let o = run(&["report", "--compare", s(&out), "--out", s(&rep)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("INVALID"), "{}", text(&o));
+    let page = std::fs::read_to_string(rep.join("index.html")).unwrap();
+    assert!(page.contains(">INVALID<") && page.contains("min_scored_fraction"));
+
+    // A valid comparison records its evidence too.
+    let good_out = p("good");
+    let o = compare_into(&f.good, &good_out, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let e = &json(&good_out.join("summary.json"))["evidence"];
+    assert_eq!(e["valid"], true);
+    assert!(e["scored_fraction"].as_f64().unwrap() > 0.5, "{e}");
+}
+
+#[test]
+fn golden_values_outside_physical_ranges_are_refused_naming_the_key() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let cases: [(&str, serde_json::Value, &str); 4] = [
+        (
+            "/noise_model/read_noise_e",
+            serde_json::json!(1e308),
+            "noise_model.read_noise_e",
+        ),
+        (
+            "/noise_model/full_well_e",
+            serde_json::json!(1e300),
+            "noise_model.full_well_e",
+        ),
+        (
+            "/parts/0/valid_fraction",
+            serde_json::json!(-3.0),
+            "parts[0].valid_fraction",
+        ),
+        (
+            "/noise_model/relative_floor",
+            serde_json::json!(50.0),
+            "noise_model.relative_floor",
+        ),
+    ];
+    for (k, (ptr, value, key)) in cases.into_iter().enumerate() {
+        let g = root.path().join(format!("g{k}"));
+        std::fs::create_dir(&g).unwrap();
+        for e in std::fs::read_dir(&f.golden).unwrap().flatten() {
+            std::fs::copy(e.path(), g.join(e.file_name())).unwrap();
+        }
+        let mut info = json(&g.join("golden.json"));
+        *info.pointer_mut(ptr).unwrap() = value;
+        std::fs::write(g.join("golden.json"), info.to_string()).unwrap();
+        let out = root.path().join(format!("cmp{k}"));
+        fails(
+            &[
+                "compare",
+                "--golden",
+                s(&g),
+                "--sample",
+                s(&f.good),
+                "--out",
+                s(&out),
+            ],
+            &[key, "golden.json"],
+        );
+        assert!(!out.exists());
+    }
+}
