@@ -301,6 +301,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             profile,
         } => {
             let out = golden_output(&out)?;
+            refuse_duplicate_parts(&parts, extend.then_some(out.as_path()))?;
             let (profile, source) = match profile {
                 Some(p) => (load_profile(&p)?, format!("--profile {p}")),
                 None => profile_of_part(&parts[0])?,
@@ -384,6 +385,24 @@ fn run(cli: Cli) -> Result<Outcome> {
         Command::Info { file, no_verify } => {
             let reader = AbtfReader::open(&file)?;
             print!("{}", abtf::describe(&reader, !no_verify));
+            if !no_verify {
+                // Planes verified by describe are not checksummed again.
+                let bad: Vec<usize> = reader
+                    .verify_all()
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, r)| r.is_err())
+                    .map(|(i, _)| i)
+                    .collect();
+                if let Some(first) = bad.first() {
+                    bail!(
+                        "{}: {} of {} planes fail their checksum (first: plane {first}); the file is damaged",
+                        file.display(),
+                        bad.len(),
+                        reader.plane_count()
+                    );
+                }
+            }
             Ok(Outcome::Ok)
         }
         Command::Render(args) => {
@@ -501,6 +520,43 @@ fn golden_output(out: &Path) -> Result<PathBuf> {
         eprintln!("note: removed {}, left by an interrupted run", p.display());
     }
     Ok(o.path)
+}
+
+/// The same part twice in a golden model would count its noise as the
+/// parts' spread: refuse a part given twice (the same file, or a copy: the
+/// same header checksum, which covers the metadata and every plane's
+/// checksum), and for `--extend` one the model already holds.
+fn refuse_duplicate_parts(parts: &[PathBuf], extend: Option<&Path>) -> Result<()> {
+    let mut seen: Vec<(PathBuf, PathBuf, u32)> = Vec::new();
+    if let Some(dir) = extend
+        && let Ok(model) = abtf_inspect::golden::GoldenModel::open(dir)
+    {
+        for p in model.parts() {
+            let path = PathBuf::from(&p.path);
+            if let Ok(real) = std::fs::canonicalize(&path) {
+                let crc = AbtfReader::open(&real).map_or(0, |r| r.header_crc());
+                seen.push((path, real, crc));
+            }
+        }
+    }
+    for part in parts {
+        let reader = AbtfReader::open(part)?;
+        let real = std::fs::canonicalize(part)
+            .with_context(|| format!("cannot resolve {}", part.display()))?;
+        let crc = reader.header_crc();
+        if let Some((first, _, _)) = seen
+            .iter()
+            .find(|(_, r, c)| *r == real || (*c == crc && crc != 0))
+        {
+            bail!(
+                "{}: the same part as {} (the same file or an identical copy); a golden model takes each part once",
+                part.display(),
+                first.display()
+            );
+        }
+        seen.push((part.clone(), real, crc));
+    }
+    Ok(())
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {

@@ -319,9 +319,11 @@ pub fn write_csv<W: Write>(out: W, records: &[HistoryRecord]) -> Result<(), csv:
     let mut w = csv::Writer::from_writer(out);
     w.write_record(CSV_HEADER)?;
     for r in records {
+        // Part ids are anyone's text: no control characters, no formula
+        // a spreadsheet would run.
         w.write_record([
             r.id.to_string(),
-            r.part_id.clone(),
+            crate::textsafe::csv_cell(&r.part_id),
             r.time_utc.clone(),
             r.profile.clone(),
             r.golden.clone(),
@@ -358,6 +360,8 @@ pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
             },
         })?;
     } else {
+        // Part ids are anyone's text: control characters shown escaped.
+        let esc = crate::textsafe::escape_control;
         let mut out = stdout.lock();
         writeln!(
             out,
@@ -369,15 +373,15 @@ pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
             writeln!(
                 out,
                 "{:<20} {:<20} {:<8} {:<5} {:>7}  {}",
-                r.time_utc,
-                r.part_id,
-                r.profile,
-                r.verdict.to_uppercase(),
+                esc(&r.time_utc),
+                esc(&r.part_id),
+                esc(&r.profile),
+                esc(&r.verdict.to_uppercase()),
                 r.defect_count,
                 if r.report_path.is_empty() {
-                    "-"
+                    "-".to_string()
                 } else {
-                    &r.report_path
+                    esc(&r.report_path)
                 }
             )
             .map_err(io)?;

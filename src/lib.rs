@@ -26,4 +26,5 @@ pub mod render;
 pub mod report;
 pub mod resample;
 pub mod rig;
+pub mod textsafe;
 pub mod tui;

@@ -489,3 +489,152 @@ fn golden_values_outside_physical_ranges_are_refused_naming_the_key() {
         assert!(!out.exists());
     }
 }
+
+#[cfg(unix)]
+#[test]
+fn interrupts_remove_temporaries_and_stale_ones_are_swept() {
+    let root = tempfile::tempdir().unwrap();
+    let out = root.path().join("part.abtf");
+    // Stale debris of a killed run (a PID no process has) and a file of
+    // the user's that merely looks alike.
+    let stale = root.path().join(".part.abtf.tmp-2147483632-0");
+    std::fs::write(&stale, b"half an ABTF").unwrap();
+    let lookalike = root.path().join(".part.abtf.tmp-notes");
+    std::fs::write(&lookalike, b"mine").unwrap();
+    // The default profile (480 situations): long enough to be interrupted.
+    for (sig, name) in [
+        (libc::SIGTERM, "SIGTERM"),
+        (libc::SIGINT, "SIGINT"),
+        (libc::SIGHUP, "SIGHUP"),
+    ] {
+        let mut child = bin()
+            .args([
+                "scan",
+                "--profile",
+                "default",
+                "--part",
+                "S",
+                "--out",
+                s(&out),
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Wait for the writer's temporary, then interrupt.
+        let prefix = format!(".part.abtf.tmp-{}-", child.id());
+        let t0 = std::time::Instant::now();
+        let mut seen = false;
+        while t0.elapsed() < std::time::Duration::from_secs(60) {
+            if names(root.path()).iter().any(|n| n.starts_with(&prefix)) {
+                seen = true;
+                break;
+            }
+            if child.try_wait().unwrap().is_some() {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        assert!(seen, "the scan never wrote its temporary");
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as libc::pid_t, sig) };
+        let o = child.wait_with_output().unwrap();
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(128 + sig), "{name}: {t}");
+        assert!(t.contains(name) && t.contains("removed"), "{t}");
+        assert!(!out.exists(), "{name}: nothing under the final name");
+        let left: Vec<String> = names(root.path())
+            .into_iter()
+            .filter(|n| n.starts_with(&prefix))
+            .collect();
+        assert!(left.is_empty(), "{name} left {left:?}");
+    }
+    assert!(!stale.exists(), "the stale temporary was swept at start");
+    assert!(lookalike.exists(), "only our own naming is swept");
+
+    // A golden model's stale temporary folder goes with the next update.
+    let f = fixture();
+    let model = root.path().join("model");
+    let o = run(&["golden", "--out", s(&model), s(&f.good)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let stale_dir = root.path().join(".model.tmp-2147483632-3");
+    std::fs::create_dir(&stale_dir).unwrap();
+    std::fs::write(stale_dir.join("mean.abtf"), b"x").unwrap();
+    let o = run(&["golden", "--extend", "--out", s(&model), s(&f.bad)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("interrupted run"), "{}", text(&o));
+    assert!(!stale_dir.exists());
+}
+
+#[test]
+fn the_same_part_twice_is_refused_in_a_golden_build() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let copy = root.path().join("copy.abtf");
+    std::fs::copy(&f.good, &copy).unwrap();
+    let model = root.path().join("m");
+    fails(
+        &["golden", "--out", s(&model), s(&f.good), s(&f.good)],
+        &["the same part as", "fine.abtf"],
+    );
+    fails(
+        &["golden", "--out", s(&model), s(&f.good), s(&copy)],
+        &["copy.abtf", "the same part as"],
+    );
+    assert!(!model.exists());
+    let o = run(&["golden", "--out", s(&model), s(&f.good)]);
+    assert!(o.status.success(), "{}", text(&o));
+    fails(
+        &["golden", "--extend", "--out", s(&model), s(&copy)],
+        &["copy.abtf", "the same part as"],
+    );
+}
+
+#[cfg(unix)]
+#[test]
+fn info_reads_special_files_bounded_and_fails_on_a_bad_checksum() {
+    let f = fixture();
+    // A device that never ends and a FIFO nobody writes: named errors, at once.
+    let t0 = std::time::Instant::now();
+    fails(&["info", "/dev/zero"], &["/dev/zero", "not a regular file"]);
+    let root = tempfile::tempdir().unwrap();
+    let fifo = root.path().join("fifo");
+    let c = std::ffi::CString::new(s(&fifo)).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    fails(&["info", s(&fifo)], &["fifo", "FIFO"]);
+    assert!(t0.elapsed() < std::time::Duration::from_secs(20));
+    // A flipped byte in the last plane: described, then exit 2.
+    let bad = root.path().join("bad.abtf");
+    let mut bytes = std::fs::read(&f.good).unwrap();
+    let n = bytes.len();
+    bytes[n / 2] ^= 0x55;
+    std::fs::write(&bad, &bytes).unwrap();
+    let t = fails(&["info", s(&bad)], &["bad.abtf", "fail their checksum"]);
+    assert!(t.contains("situations"), "the description comes first: {t}");
+    let o = run(&["info", "--no-verify", s(&bad)]);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[test]
+fn part_ids_with_control_codes_are_escaped_in_info() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let out = root.path().join("p.abtf");
+    let prof = s(&f.profile_file);
+    let o = run(&[
+        "scan",
+        "--profile",
+        prof,
+        "--part",
+        "X\u{1b}]0;owned\u{7}",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = run(&["info", s(&out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(!t.contains('\u{1b}') && !t.contains('\u{7}'), "{t:?}");
+    assert!(t.contains("X\\u{1b}]0;owned\\u{7}"), "{t}");
+}

@@ -65,11 +65,13 @@ pub fn describe(reader: &AbtfReader, verify: bool) -> String {
         ),
     );
     let m = &h.metadata;
+    // Control characters of a part id (`ESC]0;…` retitles a terminal) are
+    // shown escaped.
     let or_dash = |v: &str| {
         if v.is_empty() {
             "-".to_string()
         } else {
-            v.to_string()
+            crate::textsafe::escape_control(v)
         }
     };
     line("part id", or_dash(&m.part_id));
@@ -77,7 +79,10 @@ pub fn describe(reader: &AbtfReader, verify: bool) -> String {
     line("created (UTC)", or_dash(&m.created_utc));
     line("rig", or_dash(&m.rig));
     for (i, (k, v)) in m.extra.iter().enumerate() {
-        line(if i == 0 { "extra" } else { "" }, format!("{k} = {v}"));
+        line(
+            if i == 0 { "extra" } else { "" },
+            format!("{} = {v}", crate::textsafe::escape_control(k)),
+        );
     }
     let n = h.situations.len();
     let verdicts = verify.then(|| reader.verify_all());

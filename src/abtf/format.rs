@@ -554,6 +554,8 @@ pub enum AbtfError {
         index: usize,
         why: String,
     },
+    #[error("{path}: {why}; nothing is concluded from two versions of a file")]
+    Changed { path: PathBuf, why: String },
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 
 mod describe;
 mod format;
+mod mapguard;
 mod reader;
 mod sample;
 mod writer;

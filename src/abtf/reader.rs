@@ -68,7 +68,20 @@ pub struct AbtfReader {
     /// reads each sample plane three times (registration image, scoring,
     /// angular responses).
     verified: Vec<AtomicBool>,
+    /// The mapped file as opened (for `check_unchanged`); `None` for bytes
+    /// held in memory.
+    opened: Option<Opened>,
+    /// Watches the mapping for SIGBUS (declared before `backing`: dropped,
+    /// and so unwatched, before the mapping goes).
+    guard: Option<super::mapguard::Guard>,
     backing: Backing,
+}
+
+/// The file behind a mapping and what it was when opened.
+struct Opened {
+    file: File,
+    len: u64,
+    modified: Option<std::time::SystemTime>,
 }
 
 impl std::fmt::Debug for AbtfReader {
@@ -97,13 +110,18 @@ impl AbtfReader {
             path: path.to_path_buf(),
             source,
         };
-        let mut file = File::open(path).map_err(io)?;
+        // A regular file only: a FIFO would block the open, a device like
+        // /dev/zero would be read without bound.
+        let file = crate::fsutil::open_regular(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
         let backing = if len < MIN_HEADER_LEN {
             // Too short to be valid: read the few bytes so the error says
             // whether it is truncated or not an ABTF at all.
             let mut bytes = Vec::with_capacity(len as usize);
-            file.read_to_end(&mut bytes).map_err(io)?;
+            (&file)
+                .take(MIN_HEADER_LEN)
+                .read_to_end(&mut bytes)
+                .map_err(io)?;
             Backing::owned(&bytes)
         } else {
             // SAFETY: the mapping is read-only and lives as long as the
@@ -114,7 +132,51 @@ impl AbtfReader {
             let map = unsafe { Mmap::map(&file) }.map_err(io)?;
             Backing::Map(map)
         };
-        Self::from_backing(path.to_path_buf(), backing)
+        let guard = match &backing {
+            Backing::Map(m) => Some(super::mapguard::Guard::register(m.as_ptr(), m.len())),
+            Backing::Owned { .. } => None,
+        };
+        let modified = file.metadata().ok().and_then(|m| m.modified().ok());
+        let mut reader = Self::from_backing(path.to_path_buf(), backing)?;
+        reader.guard = guard;
+        reader.opened = Some(Opened {
+            file,
+            len,
+            modified,
+        });
+        Ok(reader)
+    }
+
+    /// Whether the file is still what was opened: not truncated under the
+    /// mapping (a SIGBUS caught, `mapguard`), same size and modification
+    /// time. Call it before concluding anything from what was read.
+    pub fn check_unchanged(&self) -> Result<(), AbtfError> {
+        let changed = |why: String| AbtfError::Changed {
+            path: self.path.clone(),
+            why,
+        };
+        if self.guard.as_ref().is_some_and(|g| g.faulted()) {
+            return Err(changed(
+                "was truncated while it was read (pages past its new end read as zeros)".into(),
+            ));
+        }
+        if let Some(o) = &self.opened {
+            let m = o.file.metadata().map_err(|source| AbtfError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+            if m.len() != o.len {
+                return Err(changed(format!(
+                    "changed size while it was read ({} bytes, then {})",
+                    o.len,
+                    m.len()
+                )));
+            }
+            if m.modified().ok() != o.modified {
+                return Err(changed("was modified while it was read".into()));
+            }
+        }
+        Ok(())
     }
 
     /// Validate an ABTF held in memory; `label` names it in errors.
@@ -136,6 +198,8 @@ impl AbtfReader {
                 .map(|_| AtomicBool::new(false))
                 .collect(),
             plane_crcs: parsed.plane_crcs,
+            opened: None,
+            guard: None,
             backing,
         })
     }
@@ -670,6 +734,45 @@ mod tests {
         ]);
         assert!(t.grid().is_none(), "test table must be scattered");
         t
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_file_truncated_under_the_mapping_is_a_named_error_not_sigbus() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.abtf");
+        let mut h = header(SampleType::F32, 1, grid_table());
+        // Planes of several pages each, so that truncation leaves whole
+        // pages of the mapping past the end of the file.
+        h.width = 256;
+        h.height = 64;
+        let n = h.situations.len();
+        let planes: Vec<Vec<f32>> = (0..n).map(|i| vec![i as f32 + 0.5; 256 * 64]).collect();
+        write_abtf(&path, h, &planes).unwrap();
+        let r = AbtfReader::open(&path).unwrap();
+        assert_eq!(r.plane_f32(0).unwrap()[0], 0.5);
+        r.check_unchanged().unwrap();
+        let len = std::fs::metadata(&path).unwrap().len();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(len / 3)
+            .unwrap();
+        // Reading past the new end: no SIGBUS; zeros fail the checksum.
+        let last = r.plane_f32(n - 1);
+        assert!(last.is_err(), "a truncated plane must not decode");
+        let e = r.check_unchanged().unwrap_err().to_string();
+        assert!(e.contains("t.abtf") && e.contains("truncated"), "{e}");
+        // Another reader of another file is unaffected.
+        let other = dir.path().join("u.abtf");
+        let mut h = header(SampleType::F32, 1, grid_table());
+        h.width = 256;
+        h.height = 64;
+        write_abtf(&other, h, &planes).unwrap();
+        let r2 = AbtfReader::open(&other).unwrap();
+        assert_eq!(r2.plane_f32(n - 1).unwrap()[0], (n - 1) as f32 + 0.5);
+        r2.check_unchanged().unwrap();
     }
 
     fn header(t: SampleType, channels: u32, situations: SituationTable) -> AbtfHeader {

@@ -577,6 +577,18 @@ impl GoldenModel {
         })
     }
 
+    /// Whether the model's files are still what was opened (none truncated
+    /// or modified while it was read; see `AbtfReader::check_unchanged`).
+    pub fn check_unchanged(&self) -> Result<(), GoldenError> {
+        for r in [&self.mean, &self.mean_lo, &self.m2]
+            .into_iter()
+            .chain(self.spread.as_ref())
+        {
+            r.check_unchanged()?;
+        }
+        Ok(())
+    }
+
     /// Whether the model stores its spread ([`SPREAD_FILE`]).
     pub fn has_stored_spread(&self) -> bool {
         self.spread.is_some()

@@ -809,6 +809,9 @@ pub fn compare(
     if cancelled() {
         return Err(CompareError::Cancelled);
     }
+    // No verdict from a file that changed (or shrank) while it was read.
+    reader.check_unchanged()?;
+    golden.check_unchanged()?;
     let t = Instant::now();
     let ctx = SummaryContext {
         golden_dir,

@@ -211,8 +211,11 @@ pub fn update_index(dir: &Path, entry: &IndexEntry) -> Result<PathBuf, ReportErr
     w.write_record(INDEX_HEADER)
         .map_err(|e| csv_err(e.to_string()))?;
     for r in &rows {
+        // Part ids are anyone's text: no control characters, no formula a
+        // spreadsheet would run (`=HYPERLINK(…)`).
+        let part = crate::textsafe::csv_cell(&r.part_id);
         w.write_record([
-            r.part_id.as_str(),
+            part.as_str(),
             r.time_utc.as_str(),
             r.verdict.as_str(),
             &r.defect_count.to_string(),

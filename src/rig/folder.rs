@@ -583,6 +583,9 @@ fn find_lp(dir: &Path) -> Result<PathBuf, RigError> {
 /// name may contain spaces: the last three tokens are the vector).
 fn read_lp(path: &Path) -> Result<Vec<Row>, RigError> {
     let text = fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    // A UTF-8 byte-order mark (Windows editors write one), as capture.csv
+    // accepts it.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
     let mut lines = text
         .lines()
         .enumerate()
@@ -1530,6 +1533,16 @@ mod tests {
         );
         assert_eq!(rows[1].file, "b.png");
         assert_eq!(rows[1].line, 3);
+    }
+
+    #[test]
+    fn lp_accepts_a_utf8_bom() {
+        let tmp = tempfile::tempdir().unwrap();
+        let lp = tmp.path().join("a.lp");
+        fs::write(&lp, "\u{feff}1\r\na.png 0 0 1\r\n").unwrap();
+        let rows = read_lp(&lp).unwrap();
+        assert_eq!(rows.len(), 1);
+        assert_eq!(rows[0].file, "a.png");
     }
 
     #[test]

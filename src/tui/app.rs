@@ -356,6 +356,10 @@ pub struct App {
     /// Where parts are scanned from (F8 toggles).
     pub rig: Rig,
     pub part_input: String,
+    /// Part ids entered (Enter) while a part was being inspected, in order:
+    /// each is inspected when the one before it ends (a barcode scanner
+    /// types ids and Enter as fast as parts arrive).
+    pub queue: std::collections::VecDeque<String>,
     pub phase: Phase,
     pub run: RunSummary,
     pub golden: GoldenState,
@@ -497,6 +501,7 @@ impl App {
             defect: None,
             rig: Rig::Virtual,
             part_input: String::new(),
+            queue: std::collections::VecDeque::new(),
             phase: Phase::Idle,
             run: RunSummary::default(),
             golden: GoldenState::default(),
@@ -645,6 +650,60 @@ fn on_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
     }
 }
 
+/// The next queued part id, started (the status keeps what the last part
+/// said, with the id now running).
+fn next_queued(app: &mut App) -> Vec<Command> {
+    let Some(part) = app.queue.pop_front() else {
+        return vec![];
+    };
+    let said = app.status.clone();
+    let cmds = start_inspection(app, part.clone());
+    if !cmds.is_empty() {
+        let before = said.map(|(_, m)| format!("{m}; ")).unwrap_or_default();
+        app.set_status(
+            Level::Info,
+            format!(
+                "{before}now inspecting queued {part:?} ({} more waiting)",
+                app.queue.len()
+            ),
+        );
+    }
+    cmds
+}
+
+/// Start inspecting `part` (a typed or a queued id).
+fn start_inspection(app: &mut App, part: String) -> Vec<Command> {
+    if app.golden.summary.is_none() {
+        app.set_status(
+            Level::Error,
+            format!(
+                "no golden model for profile {}: press F4, then B to build one",
+                app.profile_name()
+            ),
+        );
+        return vec![];
+    }
+    app.status = None;
+    app.phase = Phase::Scanning(ScanState {
+        part_id: part.clone(),
+        stage: Stage::Scanning,
+        done: 0,
+        total: 0,
+        elapsed_s: 0.0,
+        thumb: None,
+    });
+    vec![Command::Inspect(InspectRequest {
+        part_id: part,
+        profile: app.profile_spec(),
+        golden_dir: app.golden_dir(),
+        rig: app.rig,
+        defect: match app.rig {
+            Rig::Virtual => app.defect,
+            Rig::Folder | Rig::Command => None,
+        },
+    })]
+}
+
 fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
     match k.code {
         KeyCode::Esc => {
@@ -659,45 +718,33 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
             vec![]
         }
         KeyCode::Enter => {
-            if app.busy() {
-                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
-                return vec![];
-            }
             let part = app.part_input.trim().to_string();
-            if part.is_empty() {
-                app.set_status(Level::Warn, "type a part id first, then press Enter");
-                return vec![];
-            }
-            if app.golden.summary.is_none() {
+            if matches!(app.phase, Phase::Scanning(_)) && !part.is_empty() {
+                // Queued: inspected when the running part is done.
+                app.part_input.clear();
+                app.queue.push_back(part.clone());
                 app.set_status(
-                    Level::Error,
+                    Level::Info,
                     format!(
-                        "no golden model for profile {}: press F4, then B to build one",
-                        app.profile_name()
+                        "queued {part:?} ({} waiting): inspected when the running part is done",
+                        app.queue.len()
                     ),
                 );
                 return vec![];
             }
-            app.part_input.clear();
-            app.status = None;
-            app.phase = Phase::Scanning(ScanState {
-                part_id: part.clone(),
-                stage: Stage::Scanning,
-                done: 0,
-                total: 0,
-                elapsed_s: 0.0,
-                thumb: None,
-            });
-            vec![Command::Inspect(InspectRequest {
-                part_id: part,
-                profile: app.profile_spec(),
-                golden_dir: app.golden_dir(),
-                rig: app.rig,
-                defect: match app.rig {
-                    Rig::Virtual => app.defect,
-                    Rig::Folder | Rig::Command => None,
-                },
-            })]
+            if app.busy() {
+                app.set_status(Level::Warn, "busy: wait for the running job or press Esc");
+                return vec![];
+            }
+            if part.is_empty() {
+                app.set_status(Level::Warn, "type a part id first, then press Enter");
+                return vec![];
+            }
+            let cmds = start_inspection(app, part);
+            if !cmds.is_empty() {
+                app.part_input.clear();
+            }
+            cmds
         }
         KeyCode::Backspace => {
             app.part_input.pop();
@@ -1031,16 +1078,28 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
             }));
             let mut cmds: Vec<Command> = app.render_request().into_iter().collect();
             cmds.push(export);
+            cmds.extend(next_queued(app));
             cmds
         }
         JobMsg::InspectionFailed(msg) => {
             app.phase = Phase::Idle;
             app.set_status(Level::Error, msg);
-            vec![]
+            next_queued(app)
         }
         JobMsg::InspectionCancelled => {
             app.phase = Phase::Idle;
-            app.set_status(Level::Info, "scan cancelled; nothing was written");
+            let dropped = app.queue.len();
+            app.queue.clear();
+            if dropped > 0 {
+                app.set_status(
+                    Level::Info,
+                    format!(
+                        "scan cancelled; nothing was written; {dropped} queued part id(s) dropped"
+                    ),
+                );
+            } else {
+                app.set_status(Level::Info, "scan cancelled; nothing was written");
+            }
             vec![]
         }
         JobMsg::Note(level, msg) => {
@@ -1226,9 +1285,64 @@ pub(crate) mod tests {
         );
         assert!(app.part_input.is_empty(), "input cleared for the next part");
         assert!(matches!(app.phase, Phase::Scanning(_)));
-        // A second Enter while busy starts nothing.
+        // Enter while a part runs starts nothing now: the id is queued.
         typed(&mut app, "B");
         assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+        assert!(app.part_input.is_empty());
+        assert_eq!(app.queue, ["B"]);
+    }
+
+    #[test]
+    fn ids_entered_while_a_part_runs_are_queued_and_inspected_in_order() {
+        let mut app = ready_app();
+        typed(&mut app, "A-1");
+        update(&mut app, key(KeyCode::Enter));
+        // A barcode scanner: ids and Enter while A-1 runs.
+        for id in ["A-2", "A-3"] {
+            typed(&mut app, id);
+            assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+        }
+        assert_eq!(app.queue, ["A-2", "A-3"]);
+        assert!(app.status.as_ref().unwrap().1.contains("2 waiting"));
+        let inspected = |cmds: &[Command]| -> Vec<String> {
+            cmds.iter()
+                .filter_map(|c| match c {
+                    Command::Inspect(r) => Some(r.part_id.clone()),
+                    _ => None,
+                })
+                .collect()
+        };
+        // A-1 done: A-2 starts (and never "A-1A-2"); A-2 fails: A-3 starts.
+        let cmds = update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(true)))),
+        );
+        assert_eq!(inspected(&cmds), ["A-2"]);
+        assert!(matches!(&app.phase, Phase::Scanning(s) if s.part_id == "A-2"));
+        let cmds = update(
+            &mut app,
+            Event::Job(JobMsg::InspectionFailed("compare of A-2: boom".into())),
+        );
+        assert_eq!(inspected(&cmds), ["A-3"]);
+        let msg = &app.status.as_ref().unwrap().1;
+        assert!(msg.contains("boom") && msg.contains("\"A-3\""), "{msg}");
+        let cmds = update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(false)))),
+        );
+        assert!(inspected(&cmds).is_empty());
+        assert!(app.queue.is_empty());
+        assert_eq!(app.run.count, 2);
+        // Cancel drops what is queued, and says so.
+        typed(&mut app, "B-1");
+        update(&mut app, key(KeyCode::Enter));
+        typed(&mut app, "B-2");
+        update(&mut app, key(KeyCode::Enter));
+        update(&mut app, key(KeyCode::Esc));
+        let cmds = update(&mut app, Event::Job(JobMsg::InspectionCancelled));
+        assert!(inspected(&cmds).is_empty());
+        assert!(app.queue.is_empty());
+        assert!(app.status.as_ref().unwrap().1.contains("1 queued"));
     }
 
     #[test]

@@ -134,14 +134,29 @@ fn draw_settings(f: &mut Frame, app: &App, area: Rect) {
             Span::raw(defect),
         ]),
         Line::from(vec![label(" Golden  "), golden]),
-        Line::from(vec![
-            label(" Part id "),
-            Span::styled(
-                app.part_input.clone(),
-                Style::new().add_modifier(Modifier::BOLD),
-            ),
-            cursor,
-        ]),
+        Line::from({
+            let mut spans = vec![
+                label(" Part id "),
+                Span::styled(
+                    app.part_input.clone(),
+                    Style::new().add_modifier(Modifier::BOLD),
+                ),
+                cursor,
+            ];
+            if !app.queue.is_empty() {
+                let ids: Vec<String> = app
+                    .queue
+                    .iter()
+                    .map(|q| crate::textsafe::escape_control(q))
+                    .collect();
+                spans.push(Span::styled(
+                    format!("   queued ({}) ", ids.len()),
+                    Style::new().fg(Color::DarkGray),
+                ));
+                spans.push(Span::raw(ids.join(", ")));
+            }
+            spans
+        }),
     ];
     f.render_widget(Paragraph::new(lines), area);
 }
