@@ -541,13 +541,21 @@ impl Drop for OutputLock {
     }
 }
 
-/// Install the interrupt handler (SIGINT, SIGTERM, SIGHUP): remove every
+/// Install the interrupt handler (SIGINT, SIGTERM, SIGHUP; SIGXFSZ is
+/// ignored, so a file-size limit is an error, not a kill): remove every
 /// registered temporary, say so, and exit with 128 + the signal number (as
 /// a shell reports a killed process). Call once, from the binary (the
 /// operator station has its own handlers, which quit it cleanly).
 #[cfg(unix)]
 pub fn install_signal_cleanup() -> std::io::Result<()> {
     use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    // A write past the file-size limit (`ulimit -f`) fails with EFBIG, a
+    // named error whose writer removes its temporary, instead of killing
+    // the process with SIGXFSZ and leaving it.
+    // SAFETY: SIG_IGN for SIGXFSZ has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP])?;
     std::thread::Builder::new()
         .name("signals".into())

@@ -638,3 +638,107 @@ fn part_ids_with_control_codes_are_escaped_in_info() {
     assert!(!t.contains('\u{1b}') && !t.contains('\u{7}'), "{t:?}");
     assert!(t.contains("X\\u{1b}]0;owned\\u{7}"), "{t}");
 }
+
+/// `bin()` with a file-size limit of `bytes` (what `ulimit -f` sets; also a
+/// stand-in for a full disk: every write past it fails with EFBIG).
+#[cfg(unix)]
+fn limited(bytes: u64) -> Command {
+    use std::os::unix::process::CommandExt;
+    let mut c = bin();
+    // SAFETY: setrlimit is async-signal-safe; nothing else runs in the child
+    // between fork and exec.
+    unsafe {
+        c.pre_exec(move || {
+            let lim = libc::rlimit {
+                rlim_cur: bytes,
+                rlim_max: bytes,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    c
+}
+
+#[cfg(unix)]
+#[test]
+fn a_write_that_cannot_finish_changes_nothing_under_final_names() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let r = root.path().join("R");
+    let o = compare_into(&f.good, &r, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let before: Vec<(String, Vec<u8>)> = ["summary.json", "run.json", "defects.csv", "anomaly.png"]
+        .iter()
+        .map(|n| (n.to_string(), std::fs::read(r.join(n)).unwrap()))
+        .collect();
+    // The damaged part's results do not fit: exit 2, the old run intact,
+    // no temporary left.
+    let o = limited(2048)
+        .args([
+            "compare",
+            "--golden",
+            s(&f.golden),
+            "--sample",
+            s(&f.bad),
+            "--out",
+            s(&r),
+        ])
+        .output()
+        .unwrap();
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(
+        t.contains("File too large") || t.contains("too large"),
+        "{t}"
+    );
+    for (n, bytes) in &before {
+        assert_eq!(&std::fs::read(r.join(n)).unwrap(), bytes, "{n} changed");
+    }
+    assert_eq!(names(root.path()), ["R"], "no temporary or lock left");
+    // A scan that cannot write its ABTF: exit 2, not SIGXFSZ; no debris.
+    let out = root.path().join("p.abtf");
+    let o = limited(4096)
+        .args([
+            "scan",
+            "--profile",
+            s(&f.profile_file),
+            "--part",
+            "Z",
+            "--out",
+            s(&out),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("p.abtf"), "{}", text(&o));
+    assert_eq!(names(root.path()), ["R"], "no temporary left");
+}
+
+#[test]
+fn swapped_golden_files_are_refused() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let g = root.path().join("g");
+    std::fs::create_dir(&g).unwrap();
+    for e in std::fs::read_dir(&f.golden).unwrap().flatten() {
+        std::fs::copy(e.path(), g.join(e.file_name())).unwrap();
+    }
+    std::fs::rename(g.join("mean.abtf"), g.join("tmp")).unwrap();
+    std::fs::rename(g.join("m2.abtf"), g.join("mean.abtf")).unwrap();
+    std::fs::rename(g.join("tmp"), g.join("m2.abtf")).unwrap();
+    fails(
+        &[
+            "compare",
+            "--golden",
+            s(&g),
+            "--sample",
+            s(&f.good),
+            "--out",
+            s(&root.path().join("c")),
+        ],
+        &["mean.abtf", "golden_role"],
+    );
+}

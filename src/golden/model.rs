@@ -477,6 +477,31 @@ fn check_f32(r: &AbtfReader) -> Result<(), GoldenError> {
     Ok(())
 }
 
+/// The file's recorded role (`extra.golden_role`) and part count
+/// (`extra.golden_part_count`) must be the expected ones where recorded.
+fn check_role(r: &AbtfReader, role: &str, part_count: usize) -> Result<(), GoldenError> {
+    let extra = &r.header().metadata.extra;
+    if let Some(found) = extra.get("golden_role") {
+        if found.as_str() != Some(role) {
+            return Err(invalid(
+                r.path(),
+                format!("holds the golden {found} (metadata golden_role), not the {role}"),
+            ));
+        }
+    }
+    if let Some(n) = extra.get("golden_part_count") {
+        if n.as_u64() != Some(part_count as u64) {
+            return Err(invalid(
+                r.path(),
+                format!(
+                    "was written for a model of {n} parts (metadata golden_part_count), golden.json has {part_count}: the files come from different builds"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl GoldenModel {
     /// Open the golden model folder `dir` and check that its files agree.
     pub fn open(dir: &Path) -> Result<Self, GoldenError> {
@@ -504,6 +529,21 @@ impl GoldenModel {
         };
         let count_r = AbtfReader::open(&dir.join(COUNT_FILE))?;
         let reference_r = AbtfReader::open(&dir.join(REFERENCE_FILE))?;
+        // Each file says what it is and of how many parts (its metadata,
+        // written by the builder): swapped files (mean.abtf and m2.abtf) or
+        // a file of another build of the model are refused.
+        for (r, role) in [
+            (&mean, "mean"),
+            (&mean_lo, "mean_lo"),
+            (&m2, "m2"),
+            (&count_r, "count"),
+            (&reference_r, "reference"),
+        ]
+        .into_iter()
+        .chain(spread.as_ref().map(|r| (r, "spread")))
+        {
+            check_role(r, role, info.part_count)?;
+        }
         check_f32(&mean)?;
         let mh = mean.header();
         for other in [&mean_lo, &m2].into_iter().chain(spread.as_ref()) {

@@ -365,6 +365,9 @@ pub fn write_results(
     timings.total_s += timings.write_s;
     let mut summary = summary_json(r, ctx, clamped, &timings);
     summary["run_id"] = json!(run_id);
+    if let Some(cause) = &r.evidence.cause {
+        summary["invalid_cause"] = json!(cause);
+    }
     let text = serde_json::to_string_pretty(&summary)
         .map_err(|e| io_err(&path, std::io::Error::other(e)))?;
     files.push(RunFile {
@@ -542,7 +545,6 @@ fn summary_json(
         "created_utc": chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
         "verdict": r.verdict.contract_name(),
         "verdict_status": if r.verdict == super::verdict::Verdict::Invalid { "invalid" } else { "valid" },
-        "invalid_cause": r.evidence.cause,
         "evidence": r.evidence,
         "defect_count": r.defects.len(),
         "failed_rules": r.rules.iter().filter(|x| !x.passed).map(|x| x.rule.clone()).collect::<Vec<_>>(),

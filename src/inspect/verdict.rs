@@ -85,7 +85,8 @@ pub struct Evidence {
     /// Enough evidence for a verdict.
     pub valid: bool,
     /// Why not, naming the rule and the main reason the values were not
-    /// scored; `None` when valid.
+    /// scored; `None` when valid (then absent from `summary.json`).
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub cause: Option<String>,
 }
 
