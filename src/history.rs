@@ -5,11 +5,15 @@
 //! PC's archiver) read and write the same file, possibly at once, and a crash
 //! must never lose a row that was reported as recorded. Every write is one
 //! transaction, committed before the call returns, and the journal is WAL so
-//! readers do not block the station. A busy database is waited for a short
-//! time ([`BUSY_TIMEOUT`]), then reported as [`HistoryError::Locked`]; a file
-//! that is not a database is [`HistoryError::Corrupt`]. Both name the file,
-//! and neither is fatal to the station: it keeps inspecting and says the part
-//! was not recorded.
+//! readers do not block the station. A busy database is waited for
+//! ([`BUSY_TIMEOUT`], SQLite's busy handler retrying with backoff), then
+//! reported as [`HistoryError::Locked`]; a file that is not a database is
+//! [`HistoryError::Corrupt`]. Both name the file, and neither is fatal to
+//! the station. Nothing is lost silently either: [`record_durably`] and
+//! [`set_report_path_durably`] append what they could not write to a
+//! journal beside the database ([`journal_path`], one JSON line each,
+//! synced), which the next [`History::open`] replays (idempotently: a row
+//! already there is not inserted twice).
 
 use rusqlite::{Connection, OpenFlags, params};
 use std::io::Write;
@@ -20,7 +24,145 @@ use std::time::Duration;
 pub const DB_FILE: &str = "history.sqlite";
 
 /// How long a write waits for another writer before giving up.
-pub const BUSY_TIMEOUT: Duration = Duration::from_millis(1500);
+pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The journal of writes that could not reach the database at `db`:
+/// `history.sqlite.pending.jsonl` beside it.
+pub fn journal_path(db: &Path) -> PathBuf {
+    let mut name = db.file_name().unwrap_or_default().to_os_string();
+    name.push(".pending.jsonl");
+    db.with_file_name(name)
+}
+
+/// One journaled write.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+enum JournalEntry {
+    Record {
+        part_id: String,
+        time_utc: String,
+        profile: String,
+        golden: String,
+        verdict: String,
+        defect_count: u32,
+        report_path: String,
+        compare_dir: String,
+    },
+    /// The report path of the inspection of `compare_dir`.
+    ReportPath {
+        compare_dir: String,
+        report_path: String,
+    },
+}
+
+fn append_journal(db: &Path, entry: &JournalEntry) -> Result<PathBuf, HistoryError> {
+    let path = journal_path(db);
+    let io = |source| HistoryError::Io {
+        path: path.clone(),
+        source,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let mut line = serde_json::to_string(entry).map_err(|e| io(std::io::Error::other(e)))?;
+    line.push('\n');
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .map_err(io)?;
+    f.write_all(line.as_bytes()).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    Ok(path)
+}
+
+/// Where a durable write went.
+#[derive(Debug)]
+pub enum Recorded {
+    /// In the database (the row id, for a record).
+    Stored(Option<i64>),
+    /// The database could not be written (`error`): the write is in the
+    /// journal, replayed by the next [`History::open`].
+    Journaled {
+        error: HistoryError,
+        journal: PathBuf,
+    },
+}
+
+/// Record an inspection in the database at `db`, or, when that fails
+/// (busy past [`BUSY_TIMEOUT`], unreadable), in its journal. `Err` only
+/// when the journal cannot be written either.
+pub fn record_durably(db: &Path, r: &HistoryRecord) -> Result<Recorded, HistoryError> {
+    record_durably_with(db, r, BUSY_TIMEOUT)
+}
+
+fn record_durably_with(
+    db: &Path,
+    r: &HistoryRecord,
+    busy: Duration,
+) -> Result<Recorded, HistoryError> {
+    match History::open_with_timeout(db, busy).and_then(|mut h| h.record(r)) {
+        Ok(id) => Ok(Recorded::Stored(Some(id))),
+        Err(error) => {
+            let journal = append_journal(
+                db,
+                &JournalEntry::Record {
+                    part_id: r.part_id.clone(),
+                    time_utc: r.time_utc.clone(),
+                    profile: r.profile.clone(),
+                    golden: r.golden.clone(),
+                    verdict: r.verdict.clone(),
+                    defect_count: r.defect_count,
+                    report_path: r.report_path.clone(),
+                    compare_dir: r.compare_dir.clone(),
+                },
+            )?;
+            Ok(Recorded::Journaled { error, journal })
+        }
+    }
+}
+
+/// Note the report of the inspection of `compare_dir` (row `id` when it was
+/// stored), in the database or else in the journal.
+pub fn set_report_path_durably(
+    db: &Path,
+    id: Option<i64>,
+    compare_dir: &str,
+    report_path: &str,
+) -> Result<Recorded, HistoryError> {
+    set_report_path_durably_with(db, id, compare_dir, report_path, BUSY_TIMEOUT)
+}
+
+fn set_report_path_durably_with(
+    db: &Path,
+    id: Option<i64>,
+    compare_dir: &str,
+    report_path: &str,
+    busy: Duration,
+) -> Result<Recorded, HistoryError> {
+    let stored = match id {
+        Some(id) => History::open_with_timeout(db, busy)
+            .and_then(|mut h| h.set_report_path(id, report_path)),
+        // Its record is in the journal: so goes this, after it.
+        None => Err(HistoryError::Sql {
+            path: db.to_path_buf(),
+            message: "the inspection itself is still in the journal".into(),
+        }),
+    };
+    match stored {
+        Ok(()) => Ok(Recorded::Stored(None)),
+        Err(error) => {
+            let journal = append_journal(
+                db,
+                &JournalEntry::ReportPath {
+                    compare_dir: compare_dir.to_string(),
+                    report_path: report_path.to_string(),
+                },
+            )?;
+            Ok(Recorded::Journaled { error, journal })
+        }
+    }
+}
 
 /// The default database: `reports/history.sqlite`.
 pub fn default_db_path() -> PathBuf {
@@ -147,7 +289,14 @@ fn map_err(path: &Path, e: rusqlite::Error) -> HistoryError {
 impl History {
     /// Open (creating folder, file and table when missing) the database at
     /// `path` for reading and writing.
+    /// A journal left by writes that failed is replayed (best effort: what
+    /// cannot be replayed now stays for the next open).
     pub fn open(path: &Path) -> Result<History, HistoryError> {
+        Self::open_with_timeout(path, BUSY_TIMEOUT)
+    }
+
+    /// [`History::open`] waiting at most `busy` for another writer.
+    pub fn open_with_timeout(path: &Path, busy: Duration) -> Result<History, HistoryError> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| HistoryError::Io {
                 path: dir.to_path_buf(),
@@ -155,12 +304,99 @@ impl History {
             })?;
         }
         let conn = Connection::open(path).map_err(|e| map_err(path, e))?;
-        let h = History {
+        let mut h = History {
             conn,
             path: path.to_path_buf(),
         };
-        h.prepare(true)?;
+        h.prepare(true, busy)?;
+        let _ = h.replay_journal();
         Ok(h)
+    }
+
+    /// Apply the journal's writes (moved aside first, so that a writer
+    /// appending meanwhile starts a new journal) in one transaction; a
+    /// record already in the table is not inserted again. Returns how many
+    /// entries were applied.
+    pub fn replay_journal(&mut self) -> Result<usize, HistoryError> {
+        let journal = journal_path(&self.path);
+        let io = |path: &Path, source| HistoryError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        if journal.is_file() {
+            let aside = crate::fsutil::temp_sibling(&journal);
+            std::fs::rename(&journal, &aside).map_err(|e| io(&journal, e))?;
+        }
+        // Ours and those of replays that did not finish (any process).
+        let name = journal
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let prefix = format!(".{name}.tmp-");
+        let dir = crate::fsutil::parent_of(&journal);
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| io(dir, e))?
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .map(|e| e.path())
+            .collect();
+        files.sort();
+        let mut applied = 0;
+        for file in files {
+            let text = crate::fsutil::read_bounded(&file, 64 << 20).map_err(|e| io(&file, e))?;
+            let text = String::from_utf8_lossy(&text);
+            let path = self.path.clone();
+            let e = |e| map_err(&path, e);
+            let tx = self.conn.transaction().map_err(e)?;
+            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+                // A torn last line (a crash while appending) is skipped.
+                let Ok(entry) = serde_json::from_str::<JournalEntry>(line) else {
+                    continue;
+                };
+                match entry {
+                    JournalEntry::Record {
+                        part_id,
+                        time_utc,
+                        profile,
+                        golden,
+                        verdict,
+                        defect_count,
+                        report_path,
+                        compare_dir,
+                    } => {
+                        let exists: i64 = tx
+                            .query_row(
+                                "SELECT COUNT(*) FROM inspections WHERE part_id = ?1 AND time_utc = ?2 AND compare_dir = ?3",
+                                params![part_id, time_utc, compare_dir],
+                                |r| r.get(0),
+                            )
+                            .map_err(e)?;
+                        if exists == 0 {
+                            tx.execute(
+                                "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir)
+                                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                                params![part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir],
+                            )
+                            .map_err(e)?;
+                        }
+                    }
+                    JournalEntry::ReportPath {
+                        compare_dir,
+                        report_path,
+                    } => {
+                        tx.execute(
+                            "UPDATE inspections SET report_path = ?1 WHERE compare_dir = ?2",
+                            params![report_path, compare_dir],
+                        )
+                        .map_err(e)?;
+                    }
+                }
+                applied += 1;
+            }
+            tx.commit().map_err(e)?;
+            std::fs::remove_file(&file).map_err(|e| io(&file, e))?;
+        }
+        Ok(applied)
     }
 
     /// Open an existing database read-only (the `history` command).
@@ -176,13 +412,13 @@ impl History {
             conn,
             path: path.to_path_buf(),
         };
-        h.prepare(false)?;
+        h.prepare(false, BUSY_TIMEOUT)?;
         Ok(h)
     }
 
-    fn prepare(&self, write: bool) -> Result<(), HistoryError> {
+    fn prepare(&self, write: bool, busy: Duration) -> Result<(), HistoryError> {
         let e = |e| map_err(&self.path, e);
-        self.conn.busy_timeout(BUSY_TIMEOUT).map_err(e)?;
+        self.conn.busy_timeout(busy).map_err(e)?;
         // Reading the schema is what detects a file that is not a database.
         let _: i64 = self
             .conn
@@ -507,7 +743,7 @@ mod tests {
     fn locked_database_is_reported_as_locked() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(DB_FILE);
-        let mut h = History::open(&path).unwrap();
+        let mut h = History::open_with_timeout(&path, Duration::from_millis(100)).unwrap();
         let other = Connection::open(&path).unwrap();
         other.execute_batch("BEGIN EXCLUSIVE").unwrap();
         match h.record(&rec("A", "2026-12-13T10:00:00Z", "pass")) {
@@ -517,6 +753,67 @@ mod tests {
         }
         other.execute_batch("ROLLBACK").unwrap();
         h.record(&rec("A", "2026-12-13T10:00:00Z", "pass")).unwrap();
+    }
+
+    #[test]
+    fn writes_to_a_busy_database_are_journaled_and_replayed_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(DB_FILE);
+        History::open(&path).unwrap();
+        let other = Connection::open(&path).unwrap();
+        other.execute_batch("BEGIN EXCLUSIVE").unwrap();
+        let busy = Duration::from_millis(100);
+        let mut r = rec("J-1", "2026-12-13T10:00:00Z", "pass");
+        r.compare_dir = "cmp/J-1".into();
+        let Recorded::Journaled { error, journal } = record_durably_with(&path, &r, busy).unwrap()
+        else {
+            panic!("the database is locked: the record must go to the journal")
+        };
+        assert!(error.to_string().contains("locked"), "{error}");
+        assert_eq!(journal, journal_path(&path));
+        // Its report path follows it into the journal.
+        let w = set_report_path_durably_with(&path, None, "cmp/J-1", "rep/J-1/index.html", busy)
+            .unwrap();
+        assert!(matches!(w, Recorded::Journaled { .. }));
+        // A torn line (a crash while appending) does not stop the replay.
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&journal)
+            .unwrap();
+        f.write_all(b"{\"kind\":\"rec").unwrap();
+        drop(f);
+        other.execute_batch("ROLLBACK").unwrap();
+        drop(other);
+        // The next open replays it: one row, with its report path.
+        let h = History::open(&path).unwrap();
+        let rows = h.list(&HistoryFilter::default()).unwrap();
+        assert_eq!(rows.len(), 1, "{rows:?}");
+        assert_eq!(rows[0].part_id, "J-1");
+        assert_eq!(rows[0].report_path, "rep/J-1/index.html");
+        assert!(!journal.exists());
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().contains("pending"))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+        // Replayed once: a journal line of a row already there adds nothing.
+        append_journal(
+            &path,
+            &JournalEntry::Record {
+                part_id: r.part_id.clone(),
+                time_utc: r.time_utc.clone(),
+                profile: r.profile.clone(),
+                golden: r.golden.clone(),
+                verdict: r.verdict.clone(),
+                defect_count: r.defect_count,
+                report_path: String::new(),
+                compare_dir: r.compare_dir.clone(),
+            },
+        )
+        .unwrap();
+        let h = History::open(&path).unwrap();
+        assert_eq!(h.list(&HistoryFilter::default()).unwrap().len(), 1);
     }
 
     #[test]

@@ -666,11 +666,23 @@ fn inspect(
         report_path: String::new(),
         compare_dir: compare_dir.display().to_string(),
     };
-    let history_id = match History::open(&paths.db).and_then(|mut h| h.record(&record)) {
-        Ok(id) => Some(id),
-        Err(e) => {
+    // Never lost silently: what the database does not take now goes to its
+    // journal, replayed the next time it is opened.
+    let history_id = match crate::history::record_durably(&paths.db, &record) {
+        Ok(crate::history::Recorded::Stored(id)) => id,
+        Ok(crate::history::Recorded::Journaled { error, journal }) => {
             let _ = tx.send(JobMsg::Note(
                 Level::Warn,
+                format!(
+                    "history busy ({error}): recorded in {} for later",
+                    journal.display()
+                ),
+            ));
+            None
+        }
+        Err(e) => {
+            let _ = tx.send(JobMsg::Note(
+                Level::Error,
                 format!("not recorded in the history: {e}"),
             ));
             None
@@ -691,18 +703,25 @@ fn inspect(
 }
 
 fn export(paths: &StationPaths, compare_dir: &Path, history_id: Option<i64>) -> JobMsg {
+    use crate::history::{Recorded, set_report_path_durably};
     let opts = crate::report::ReportOptions {
         reports_root: paths.reports_root.clone(),
         ..Default::default()
     };
     match crate::report::write_report(compare_dir, None, &opts) {
         Ok(r) => {
-            let note = match history_id {
-                Some(id) => History::open(&paths.db)
-                    .and_then(|mut h| h.set_report_path(id, &r.index_html.display().to_string()))
-                    .err()
-                    .map(|e| format!("report written, but not noted in the history: {e}")),
-                None => None,
+            let note = match set_report_path_durably(
+                &paths.db,
+                history_id,
+                &compare_dir.display().to_string(),
+                &r.index_html.display().to_string(),
+            ) {
+                Ok(Recorded::Stored(_)) => None,
+                Ok(Recorded::Journaled { journal, .. }) => Some(format!(
+                    "report written; the history notes it from {} when it can",
+                    journal.display()
+                )),
+                Err(e) => Some(format!("report written, but not noted in the history: {e}")),
             };
             JobMsg::ReportDone {
                 path: r.index_html,
