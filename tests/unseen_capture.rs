@@ -353,14 +353,21 @@ fn clipped_blacks_are_named() {
         info.contains("clipped blacks"),
         "no clipped-black warning: {info}"
     );
-    // compare repeats it.
+    // compare repeats it. So dark a part may leave too little scored for
+    // a verdict (inspection.min_scored_fraction): exit 2, and the results
+    // folder says why.
     let r = root.join("r");
     let o = compare(&golden, &part, &r);
+    let sj = std::fs::read_to_string(r.join("summary.json")).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&sj).unwrap();
+    let invalid = summary["verdict_status"] == "invalid";
     assert!(
-        o.status.code().is_some_and(|c| c < 2),
+        o.status.code().is_some_and(|c| c < 2) || (o.status.code() == Some(2) && invalid),
         "compare: {}",
         text(&o)
     );
-    let sj = std::fs::read_to_string(r.join("summary.json")).unwrap();
+    if invalid {
+        assert!(text(&o).contains("too dark"), "{}", text(&o));
+    }
     assert!(sj.contains("golden model: clipped blacks"), "{sj}");
 }

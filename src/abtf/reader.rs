@@ -132,13 +132,12 @@ impl AbtfReader {
             let map = unsafe { Mmap::map(&file) }.map_err(io)?;
             Backing::Map(map)
         };
-        let guard = match &backing {
-            Backing::Map(m) => Some(super::mapguard::Guard::register(m.as_ptr(), m.len())),
-            Backing::Owned { .. } => None,
-        };
         let modified = file.metadata().ok().and_then(|m| m.modified().ok());
         let mut reader = Self::from_backing(path.to_path_buf(), backing)?;
-        reader.guard = guard;
+        // Watched only while the reader (and so the mapping) lives.
+        if let Backing::Map(m) = &reader.backing {
+            reader.guard = Some(super::mapguard::Guard::register(m.as_ptr(), m.len()));
+        }
         reader.opened = Some(Opened {
             file,
             len,
