@@ -398,6 +398,11 @@ pub struct InspectionSettings {
     /// Whether `threshold_high` / `threshold_low` were written in the
     /// profile: explicit thresholds win over calibrated ones.
     pub explicit_thresholds: bool,
+    /// The coherent and smoothed scores (`inspection.coherent`, default
+    /// false: opt-in): evidence over all situations against how the golden
+    /// parts differ (`inspect::coherent`) joins the per-situation score,
+    /// with calibrated thresholds only.
+    pub coherent: bool,
 }
 
 /// Which lighting situations a comparison scores.
@@ -734,6 +739,8 @@ struct RawInspection {
     coarse_to_fine: Option<bool>,
     #[serde(skip_serializing_if = "Option::is_none")]
     false_reject_rate: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    coherent: Option<bool>,
     // A table: last, TOML writes plain values before sub-tables.
     #[serde(skip_serializing_if = "Option::is_none")]
     max_count_per_class: Option<RawClassLimits>,
@@ -1232,6 +1239,7 @@ impl Check<'_> {
             coarse_to_fine: raw.coarse_to_fine.unwrap_or(false),
             false_reject_rate,
             explicit_thresholds: raw.threshold_high.is_some() || raw.threshold_low.is_some(),
+            coherent: raw.coherent.unwrap_or(true),
             threshold_high,
             threshold_low,
             min_defect_area_mm2: self.non_negative(
@@ -1491,6 +1499,7 @@ impl Profile {
                     }
                 },
                 coarse_to_fine: i.coarse_to_fine.then_some(true),
+                coherent: (!i.coherent).then_some(false),
                 max_count_per_class: (!i.max_count_per_class.is_empty()).then(|| {
                     let l = &i.max_count_per_class;
                     RawClassLimits {

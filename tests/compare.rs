@@ -2674,3 +2674,56 @@ fn an_isotropic_symmetric_part_uses_the_image_path_unchanged() {
         _ => panic!("with {with:?}, image only {without:?}"),
     }
 }
+
+/// With per-part micro-texture on (the shipped quick profile) and the
+/// thresholds left to the calibration: a stain too faint for any single
+/// situation is found through the evidence over all situations
+/// (`inspect::coherent`), a good part still passes, and switching the
+/// scores off says so in `summary.json`.
+#[test]
+fn a_faint_stain_is_found_by_the_evidence_over_all_situations() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut profile = Profile::builtin("quick").expect("quick");
+    assert_eq!(profile.sim.part_variation, 1.0);
+    profile.inspection.explicit_thresholds = false;
+    profile.inspection.coherent = true;
+    let golden = common::golden_of_good_parts(dir.path(), &profile, 5, 101);
+    assert!(golden.join(abtf_inspect::golden::COHERENT_FILE).is_file());
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(golden.join("golden.json")).unwrap()).unwrap();
+    let scales = info["smooth_scale"].as_array().expect("smooth_scale");
+    assert_eq!(scales.len(), 2 * 80, "two radii x 80 situations");
+    assert!(scales.iter().all(|v| v.as_f64().unwrap() >= 0.0));
+
+    let opts = CompareOptions::from_profile(&profile);
+    let good = common::scan_virtual(dir.path(), &profile, "good", "good", 201, &[]);
+    let out = dir.path().join("good-out");
+    let r = compare(&golden, &good, &profile, &out, &opts).unwrap();
+    assert_eq!(r.verdict, Verdict::Pass, "{}", describe(&r));
+    assert!(r.coherent.used && r.coherent.smoothed, "{:?}", r.coherent);
+
+    let stain = "stain:x=64,y=64,radius=10,strength=0.2";
+    let bad = common::scan_virtual(dir.path(), &profile, "stained", "stained", 301, &[stain]);
+    let out = dir.path().join("stained-out");
+    let r = compare(&golden, &bad, &profile, &out, &opts).unwrap();
+    assert_eq!(r.verdict, Verdict::Fail, "{}", describe(&r));
+    assert!(r.coherent.pixels_raised_over_low > 50, "{:?}", r.coherent);
+    let hit = r
+        .defects
+        .iter()
+        .any(|d| (d.centroid_x - 64.0).abs() < 16.0 && (d.centroid_y - 64.0).abs() < 16.0);
+    assert!(hit, "no defect at the stain: {}", describe(&r));
+    let s = summary(&out);
+    assert_eq!(s["anomaly"]["coherent"]["used"], true);
+    check_results(&out, Verdict::Fail);
+
+    let mut off = profile.clone();
+    off.inspection.coherent = false;
+    let out = dir.path().join("off-out");
+    let r = compare(&golden, &bad, &off, &out, &opts).unwrap();
+    assert!(!r.coherent.used);
+    assert_eq!(
+        summary(&out)["anomaly"]["coherent"]["note"],
+        "inspection.coherent = false"
+    );
+}

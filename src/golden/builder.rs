@@ -40,8 +40,8 @@
 
 use super::calibration;
 use super::model::{
-    COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, INFO_FILE, M2_FILE,
-    MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
+    COHERENT_FILE, COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart,
+    INFO_FILE, M2_FILE, MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
 };
 use super::noise::storage_step_of;
 use super::noise_fit::{self, NoiseFit, NoiseSamples};
@@ -50,6 +50,7 @@ use super::{GoldenError, GoldenOptions, GoldenProgress, GoldenReport, io_err};
 use crate::abtf::{AbtfHeader, AbtfReader, AbtfWriter, Metadata, SampleType};
 use crate::build::AcquisitionRecord;
 use crate::image_buf::ImageF32;
+use crate::inspect::coherent::{CoherentAccum, CoherentNull, CoherentStat};
 use crate::inspect::deviation::{PixelAccum, ScoreLimits, SpreadModel, misregistration_variance};
 use crate::inspect::planes::{
     AzimuthBlend, PlaneView, RegistrationImage, blend_decoded, registration_image_checked_with,
@@ -760,6 +761,14 @@ struct LooSet {
     parts: Vec<usize>,
     models: Vec<SpreadModel>,
     accums: Vec<std::sync::Mutex<PixelAccum>>,
+    /// Per part its coherent sums (`inspect::coherent`).
+    coherent: Vec<std::sync::Mutex<CoherentAccum>>,
+    /// Per part its smoothed-score aggregates (`inspect::coherent::smoothed_z`
+    /// over the plane's scale), and per plane that scale.
+    /// (part-major, one per radius of `radii`)
+    smooth: Vec<std::sync::Mutex<PixelAccum>>,
+    smooth_scale: Vec<std::sync::atomic::AtomicU64>,
+    radii: Vec<usize>,
     count: Vec<u32>,
     rank: usize,
 }
@@ -812,12 +821,24 @@ impl LooSet {
             ));
         }
         let rank = rank.max(1) as usize;
+        let radii = crate::inspect::coherent::SMOOTH_RADII_PX.to_vec();
         Ok(Self {
+            radii: radii.clone(),
             parts: parts.to_vec(),
             models,
             accums: parts
                 .iter()
                 .map(|_| std::sync::Mutex::new(PixelAccum::new(pixels, rank)))
+                .collect(),
+            coherent: parts
+                .iter()
+                .map(|_| std::sync::Mutex::new(CoherentAccum::new(pixels)))
+                .collect(),
+            smooth: (0..parts.len() * radii.len())
+                .map(|_| std::sync::Mutex::new(PixelAccum::new(pixels, rank)))
+                .collect(),
+            smooth_scale: (0..frame.situations.len() * radii.len())
+                .map(|_| std::sync::atomic::AtomicU64::new(f64::NAN.to_bits()))
                 .collect(),
             count: total_count.to_vec(),
             rank,
@@ -840,6 +861,7 @@ impl LooSet {
     ) -> Result<(), GoldenError> {
         let ch = source.channels;
         let width = source.width;
+        let mut smoothed: Vec<(usize, Vec<f32>)> = Vec::with_capacity(self.parts.len());
         for (slot, &k) in self.parts.iter().enumerate() {
             let (x, valid) = source.part_plane(k, i, &mut w.bufs, false)?;
             let x = x.to_vec();
@@ -920,15 +942,129 @@ impl LooSet {
                     acc.push(p as usize, z, i as u32, f32::INFINITY);
                 }
             }
+            if let Ok(mut acc) = self.coherent[slot].lock() {
+                crate::inspect::coherent::push_plane(
+                    &mut acc,
+                    &x,
+                    &valid,
+                    None,
+                    &w.loo_mean,
+                    &w.loo_spread,
+                    ch,
+                    inv_gain,
+                    lim,
+                );
+            }
+            let mut z = Vec::new();
+            crate::inspect::coherent::z_plane(
+                &x,
+                &valid,
+                None,
+                &w.loo_mean,
+                &w.loo_spread,
+                ch,
+                inv_gain,
+                lim,
+                &mut z,
+            );
+            crate::inspect::coherent::detrend_affine(
+                &mut z,
+                width,
+                self.count.len() / width.max(1),
+            );
+            smoothed.push((slot, z));
+        }
+        // Per radius the plane's scale: the RMS smoothed z of all its parts.
+        let n_sit = self.smooth_scale.len() / self.radii.len().max(1);
+        let height = self.count.len() / width.max(1);
+        let mut sz = Vec::new();
+        for (r_idx, &r) in self.radii.iter().enumerate() {
+            let all: Vec<(usize, Vec<f32>)> = smoothed
+                .iter()
+                .map(|(slot, z)| {
+                    crate::inspect::coherent::smoothed_z(z, width, height, r, &mut sz);
+                    (*slot, sz.clone())
+                })
+                .collect();
+            // Per part its sum of squares and count.
+            let per: Vec<(f64, u64)> = all
+                .iter()
+                .map(|(_, sz)| {
+                    sz.iter()
+                        .filter(|v| v.is_finite())
+                        .fold((0f64, 0u64), |(s, n), &v| {
+                            (s + f64::from(v) * f64::from(v), n + 1)
+                        })
+                })
+                .collect();
+            let (sum, n) = per
+                .iter()
+                .fold((0f64, 0u64), |(s, n), &(a, b)| (s + a, n + b));
+            if n == 0 || sum <= 0.0 {
+                continue;
+            }
+            let scale = (sum / n as f64).sqrt();
+            self.smooth_scale[r_idx * n_sit + i].store(scale.to_bits(), Ordering::Relaxed);
+            for ((slot, sz), &(s_k, n_k)) in all.iter().zip(&per) {
+                // Each part is divided by the scale of the others, as a new
+                // part is divided by the scale of the golden parts: a scale
+                // that a part sets itself would hide how much it varies
+                // from part to part.
+                let (rest, n_rest) = (sum - s_k, n - n_k);
+                let own = if n_rest > 0 && rest > 0.0 {
+                    (rest / n_rest as f64).sqrt()
+                } else {
+                    scale
+                };
+                let inv = (1.0 / own) as f32;
+                if let Ok(mut acc) = self.smooth[slot * self.radii.len() + r_idx].lock() {
+                    for (p, &v) in sz.iter().enumerate() {
+                        if v.is_finite() {
+                            acc.push(p, v * inv, i as u32, f32::INFINITY);
+                        }
+                    }
+                }
+            }
         }
         Ok(())
     }
 
     /// Per part its anomaly map (the `rank`-th largest |z|; NaN where no
-    /// situation was scored).
-    fn into_maps(self) -> Vec<Vec<f32>> {
+    /// situation was scored) and its coherent statistics.
+    fn into_maps(self) -> LooMaps {
         let _ = self.rank;
-        self.accums
+        let smooth_scale: Vec<f64> = self
+            .smooth_scale
+            .iter()
+            .map(|b| f64::from_bits(b.load(Ordering::Relaxed)))
+            .map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 })
+            .collect();
+        // Per part the largest over the radii.
+        let nr = self.radii.len().max(1);
+        let per: Vec<Vec<f32>> = self
+            .smooth
+            .into_iter()
+            .map(|m| m.into_inner().unwrap_or_else(|e| e.into_inner()).scores())
+            .collect();
+        let smooth: Vec<Vec<f32>> = per
+            .chunks(nr)
+            .map(|c| {
+                let mut out = c[0].clone();
+                for other in &c[1..] {
+                    for (o, &v) in out.iter_mut().zip(other) {
+                        *o = o.max(v);
+                    }
+                }
+                out
+            })
+            .collect();
+        let coherent = self
+            .coherent
+            .into_iter()
+            .map(|m| m.into_inner().unwrap_or_else(|e| e.into_inner()).stats())
+            .collect();
+        let maps = self
+            .accums
             .into_iter()
             .map(|m| {
                 let acc = m.into_inner().unwrap_or_else(|e| e.into_inner());
@@ -939,8 +1075,25 @@ impl LooSet {
                     .map(|(s, n)| if n == 0 { f32::NAN } else { s })
                     .collect()
             })
-            .collect()
+            .collect();
+        LooMaps {
+            maps,
+            coherent,
+            smooth,
+            smooth_scale,
+        }
     }
+}
+
+/// What the leave-one-out scoring gives per batch part.
+struct LooMaps {
+    /// The per-situation anomaly map (NaN where nothing was scored).
+    maps: Vec<Vec<f32>>,
+    coherent: Vec<Vec<CoherentStat>>,
+    /// The smoothed-score map.
+    smooth: Vec<Vec<f32>>,
+    /// Per plane the smoothed z's scale (NaN: none).
+    smooth_scale: Vec<f64>,
 }
 
 /// Build a new model or extend `prior` with `parts`; the result goes to
@@ -1206,6 +1359,8 @@ pub(crate) fn run(
             settings: opts.settings.clone(),
             thresholds: None,
             warnings: Vec::new(),
+            smooth_scale: None,
+            score_factors: None,
         },
     };
     if u32::try_from(info.part_count).is_err() {
@@ -1472,7 +1627,9 @@ pub(crate) fn run(
         ch,
         info.noise_model,
     );
-    let loo_parts: Vec<usize> = if opts.calibrate && n_full >= 2 {
+    // Scored leave-one-out also without calibration: the coherent null
+    // needs them.
+    let loo_parts: Vec<usize> = if n_full >= 2 {
         (0..inputs.len().min(calibration::MAX_LOO_PARTS)).collect()
     } else {
         Vec::new()
@@ -1544,9 +1701,116 @@ pub(crate) fn run(
             .map(|q| f64::from_bits(q.load(Ordering::Relaxed)))
             .collect(),
     );
-    // Thresholds from the leave-one-out scores.
+    // The coherent null (`inspect::coherent`): the prior's parts and each
+    // batch part's leave-one-out statistics; the batch parts' calibration
+    // maps take their coherent scores against the null without them.
+    let mut coherent_null = None;
+    let mut loo_maps = None;
     if !loo.is_empty() {
-        let maps = loo.into_maps();
+        let LooMaps {
+            mut maps,
+            coherent: stats,
+            smooth,
+            smooth_scale,
+        } = loo.into_maps();
+        let mut null = prior
+            .and_then(|g| g.coherent_null().cloned())
+            .unwrap_or_else(|| CoherentNull::empty(width as usize, height as usize));
+        for st in &stats {
+            null.add(st);
+        }
+        info.smooth_scale = None;
+        info.score_factors = None;
+        // Always measured (a comparison may switch the scores on); they join
+        // the calibration maps only where `compare` would use them.
+        let join = inspection.coherent && !inspection.explicit_thresholds;
+        {
+            // Each part's coherent score against the null without it; NaN
+            // where its plain map has none.
+            let coh: Vec<Vec<f32>> = maps
+                .iter()
+                .zip(&stats)
+                .map(|(map, st)| {
+                    null.without(st)
+                        .scores(st)
+                        .into_iter()
+                        .zip(map)
+                        .map(|(c, m)| if m.is_finite() { c } else { f32::NAN })
+                        .collect()
+                })
+                .collect();
+            let has_smooth = smooth_scale.iter().any(|&v| v > 0.0);
+            let sm: Vec<Vec<f32>> = maps
+                .iter()
+                .zip(&smooth)
+                .map(|(map, s)| {
+                    s.iter()
+                        .zip(map)
+                        .map(|(&c, m)| if m.is_finite() { c } else { f32::NAN })
+                        .collect()
+                })
+                .collect();
+            // Each extra score on the plain score's scale: multiplied by the
+            // ratio of the thresholds each would be calibrated to alone (at
+            // most 1), so that a threshold written in the profile keeps its
+            // meaning and each score alone fires on good parts no more often
+            // than the plain one.
+            let alone = |m: &[Vec<f32>]| {
+                calibration::calibrate(
+                    &calibration::NullScores {
+                        maps: m,
+                        width: width as usize,
+                        height: height as usize,
+                    },
+                    inspection.false_reject_rate,
+                    0.5,
+                )
+                .threshold_high
+            };
+            let t_plain = alone(&maps);
+            let factor = |t: f64| {
+                if t > 0.0 && t_plain > 0.0 {
+                    (t_plain / t).min(1.0)
+                } else {
+                    1.0
+                }
+            };
+            let f_coh = factor(alone(&coh));
+            let f_sm = if has_smooth { factor(alone(&sm)) } else { 1.0 };
+            for (map, (c, s)) in maps.iter_mut().zip(coh.iter().zip(&sm)).filter(|_| join) {
+                for (m, (&c, &s)) in map.iter_mut().zip(c.iter().zip(s)) {
+                    if !m.is_finite() {
+                        continue;
+                    }
+                    let c = c * f_coh as f32;
+                    let s = if has_smooth { s * f_sm as f32 } else { 0.0 };
+                    *m = m.max(c).max(s);
+                }
+            }
+            if has_smooth {
+                info.smooth_scale = Some(smooth_scale);
+            }
+            info.score_factors = Some(crate::golden::model::ScoreFactors {
+                coherent: f_coh,
+                smoothed: f_sm,
+                plain_threshold: t_plain,
+            });
+        }
+        coherent_null = Some(null);
+        loo_maps = Some(maps);
+    }
+    if let Some(null) = &coherent_null {
+        write_single(
+            &tmp.path.join(COHERENT_FILE),
+            AbtfHeader {
+                channels: crate::inspect::coherent::NULL_CHANNELS as u32,
+                ..single_plane_header(&frame, metadata_for("coherent", &frame, part_count, &now))
+            },
+            null.sums.clone(),
+        )?;
+    }
+    // Thresholds from the leave-one-out scores.
+    if let Some(maps) = loo_maps.filter(|_| opts.calibrate) {
         let ratio = if inspection.threshold_high > 0.0 {
             inspection.threshold_low / inspection.threshold_high
         } else {

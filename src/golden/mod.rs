@@ -36,8 +36,9 @@ mod welford;
 pub use builder::{registration_image, registration_image_of};
 pub use calibration::ThresholdCalibration;
 pub use model::{
-    COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart, GoldenSettings,
-    INFO_FILE, M2_FILE, MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE, SPREAD_FILE,
+    COHERENT_FILE, COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart,
+    GoldenSettings, INFO_FILE, M2_FILE, MEAN_FILE, MEAN_LO_FILE, PartTransform, REFERENCE_FILE,
+    SPREAD_FILE, ScoreFactors,
 };
 pub use noise::NoiseModel;
 pub use noise_fit::NoiseFit;

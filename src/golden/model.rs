@@ -44,6 +44,11 @@ pub const COUNT_FILE: &str = "count.abtf";
 /// Registration image of the reference part, the golden frame (f32 ABTF,
 /// 1 plane, 1 channel).
 pub const REFERENCE_FILE: &str = "reference.abtf";
+/// The golden parts' coherent statistics (f32 ABTF, 1 plane, 4 channels:
+/// per pixel Σ a², Σ q, Σ q² and the number of parts, each part scored
+/// leave-one-out; `inspect::coherent`). Optional: a model without it (one
+/// part, or written before it existed) has no coherent score.
+pub const COHERENT_FILE: &str = "coherent.abtf";
 /// Largest `golden.json` accepted (a million parts fit easily).
 const MAX_INFO_LEN: u64 = 256 << 20;
 
@@ -137,6 +142,27 @@ pub struct GoldenInfo {
     /// calibrate, clipped blacks, a part much brighter than the reference).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
+    /// Per situation (plane order) the RMS of the golden parts'
+    /// leave-one-out smoothed z (`inspect::coherent::smoothed_z`): what the
+    /// smoothed score is divided by; 0 for a plane without one. Absent: no
+    /// smoothed score (one part, or a model written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smooth_scale: Option<Vec<f64>>,
+    /// What the coherent and smoothed scores are multiplied by to put them
+    /// on the plain score's scale (`docs/inspection.md`, stage 5a).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_factors: Option<ScoreFactors>,
+}
+
+/// `golden.json` → `score_factors`: the ratio of the threshold the plain
+/// per-situation score alone would be calibrated to over the one each
+/// extra score alone would be (at most 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScoreFactors {
+    pub coherent: f64,
+    pub smoothed: f64,
+    /// The plain score's own calibrated threshold.
+    pub plain_threshold: f64,
 }
 
 /// The inspection settings a golden model carries (`golden.json` →
@@ -235,6 +261,8 @@ pub struct GoldenModel {
     /// Parts covering each pixel, row-major.
     count: Vec<u32>,
     reference: ImageF32,
+    /// The coherent null ([`COHERENT_FILE`]), when the model has one.
+    coherent: Option<crate::inspect::coherent::CoherentNull>,
 }
 
 impl std::fmt::Debug for GoldenModel {
@@ -342,6 +370,28 @@ pub(crate) fn read_info(dir: &Path) -> Result<GoldenInfo, GoldenError> {
         t.validate().map_err(|why| invalid(&path, why))?;
     }
     check_physical(&info).map_err(|why| invalid(&path, why))?;
+    if let Some(f) = &info.score_factors
+        && !(f.coherent > 0.0 && f.coherent <= 1.0 && f.smoothed > 0.0 && f.smoothed <= 1.0)
+    {
+        return Err(invalid(
+            &path,
+            format!(
+                "score_factors = {} / {} (must be in (0, 1])",
+                f.coherent, f.smoothed
+            ),
+        ));
+    }
+    if let Some(sc) = &info.smooth_scale
+        && let Some((i, bad)) = sc
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0 && **v < 1e6))
+    {
+        return Err(invalid(
+            &path,
+            format!("smooth_scale[{i}] = {bad} (must be finite, >= 0 and below 1e6)"),
+        ));
+    }
     Ok(info)
 }
 
@@ -605,6 +655,50 @@ impl GoldenModel {
             channels: 1,
             data: reference_r.plane_f32(0)?,
         };
+        let coherent_path = dir.join(COHERENT_FILE);
+        let coherent = if coherent_path.exists() {
+            let r = AbtfReader::open(&coherent_path)?;
+            check_f32(&r)?;
+            let h = r.header();
+            let want = crate::inspect::coherent::NULL_CHANNELS as u32;
+            if h.width != mh.width
+                || h.height != mh.height
+                || h.channels != want
+                || r.plane_count() != 1
+            {
+                return Err(invalid(
+                    r.path(),
+                    format!(
+                        "{}x{} pixels, {} channels, {} planes (expected {}x{}, {want} channels, 1 plane)",
+                        h.width,
+                        h.height,
+                        h.channels,
+                        r.plane_count(),
+                        mh.width,
+                        mh.height
+                    ),
+                ));
+            }
+            let null = crate::inspect::coherent::CoherentNull::from_sums(
+                mh.width as usize,
+                mh.height as usize,
+                r.plane_f32(0)?,
+            )
+            .map_err(|e| invalid(r.path(), e.to_string()))?;
+            if null.parts() as usize > info.part_count {
+                return Err(invalid(
+                    r.path(),
+                    format!(
+                        "{} parts at a pixel, the model has {}",
+                        null.parts(),
+                        info.part_count
+                    ),
+                ));
+            }
+            Some(null)
+        } else {
+            None
+        };
         Ok(Self {
             dir: dir.to_path_buf(),
             info,
@@ -614,6 +708,7 @@ impl GoldenModel {
             spread,
             count,
             reference,
+            coherent,
         })
     }
 
@@ -627,6 +722,12 @@ impl GoldenModel {
             r.check_unchanged()?;
         }
         Ok(())
+    }
+
+    /// The golden parts' coherent statistics ([`COHERENT_FILE`]), when the
+    /// model has them.
+    pub fn coherent_null(&self) -> Option<&crate::inspect::coherent::CoherentNull> {
+        self.coherent.as_ref()
     }
 
     /// Whether the model stores its spread ([`SPREAD_FILE`]).

@@ -33,6 +33,7 @@
 //! 6. **Verdict** from the profile's rules ([`super::verdict`]) and the
 //!    **outputs** of the DESIGN.md contract ([`super::output`]).
 
+use super::coherent::{self, CoherentAccum};
 use super::defects::{self, Defect, DefectClass, ResponseSample};
 use super::deviation::{
     PixelAccum, PlaneLimits, PointTaps, PointWarp, ScorePass, SituationScore, SpreadModel,
@@ -165,6 +166,8 @@ pub struct Timings {
     pub deviation_s: f64,
     pub segment_s: f64,
     pub response_s: f64,
+    /// The coherent pass (`inspect::coherent`).
+    pub coherent_s: f64,
     pub write_s: f64,
     pub total_s: f64,
 }
@@ -231,6 +234,8 @@ pub struct CompareResult {
     pub azimuth: AzimuthSummary,
     /// Which situations were scored, and how.
     pub selection: SituationsSummary,
+    /// The coherent score (`inspect::coherent`).
+    pub coherent: CoherentSummary,
     /// Things worth knowing that did not stop the comparison.
     pub warnings: Vec<String>,
     /// Where the results were written.
@@ -460,11 +465,9 @@ pub fn compare(
                 let mut plain = vec![0f32; spp];
                 let mut valid_plain = Vec::new();
                 let mut mean = vec![0f32; spp];
-                let mut m2 = vec![0f32; spp];
                 let mut spread = vec![0f32; spp];
+                let mut mean_spread = PlaneSpread::new(&golden, &spread_model);
                 let mut scratch = Vec::new();
-                let mut sat = Vec::new();
-                let mut extra = Vec::new();
                 // A part plane as the cache holds it: decoded and warped into
                 // the golden frame (a warp is linear: blending warped planes is
                 // warping the blend; the second pass blends in the same order).
@@ -494,23 +497,7 @@ pub fn compare(
                         wmap.validity(&plain, ch, &mut valid_plain);
                     }
                     golden.mean_plane(i, &mut mean)?;
-                    // The spread the golden builder stored, or (an older model)
-                    // the same computed here.
-                    if !golden.stored_spread_plane(i, &mut spread)? {
-                        golden.m2_plane(i, &mut m2)?;
-                        let floors: Vec<[f64; 3]> = (0..ch)
-                            .map(|k| golden.info().floor_coefficients(i, k))
-                            .collect();
-                        misregistration_variance(&mean, width as usize, ch, &mut extra);
-                        spread_model.spread_plane_with(
-                            &mean,
-                            &m2,
-                            &mut spread,
-                            &mut sat,
-                            &floors,
-                            &extra,
-                        );
-                    }
+                    mean_spread.spread(i, &mean, &mut spread)?;
                     // The gain from the interpolated value, also for the
                     // envelope: the uncompensated one is biased by the very
                     // azimuth shift being compensated (with it the synthetic
@@ -642,8 +629,60 @@ pub fn compare(
         skipped: n_sit - plan.full.len() - plan.tiles.len(),
         coarse: tiles_summary,
     };
-    let scores = acc.scores();
+    let mut scores = acc.scores();
     timings.deviation_s = t.elapsed().as_secs_f64();
+    // The per-situation score alone, for the extended-region rule.
+    let mut plain_scores = None;
+    // Evidence over all situations (`inspect::coherent`), against how the
+    // golden parts differ: the larger of the two scores.
+    let t = Instant::now();
+    // Only with calibrated thresholds: they are set on the same maximum of
+    // the scores; a threshold written in the profile was chosen for the
+    // per-situation score alone.
+    let use_coherent = settings.coherent && !settings.explicit_thresholds;
+    let coherent = match golden.coherent_null().filter(|_| use_coherent) {
+        None => CoherentSummary::absent(settings.coherent, settings.explicit_thresholds),
+        Some(null) => {
+            let (cacc, smooth) = coherent_pass(&ctx, &plan.full, &stats, inside, rank, &cancelled)?;
+            plain_scores = Some(scores.clone());
+            let factors = golden.info().score_factors;
+            let (f_coh, f_sm) =
+                factors.map_or((1.0, 1.0), |f| (f.coherent as f32, f.smoothed as f32));
+            let cs: Vec<f32> = null
+                .scores(&cacc.stats())
+                .into_iter()
+                .map(|c| c * f_coh)
+                .collect();
+            let smooth = smooth.map(|v| v.into_iter().map(|c| c * f_sm).collect::<Vec<f32>>());
+
+            let mut raised = 0u64;
+            let (mut max, mut max_smooth) = (0f32, 0f32);
+            for (p, (s, c)) in scores.iter_mut().zip(cs).enumerate() {
+                max = max.max(c);
+                let m = smooth.as_ref().map_or(0.0, |sm| sm[p]);
+                max_smooth = max_smooth.max(m);
+                let c = c.max(m);
+                if c > *s {
+                    *s = c;
+                    if c >= low {
+                        raised += 1;
+                    }
+                }
+            }
+            CoherentSummary {
+                used: true,
+                parts: null.parts(),
+                situations: plan.full.len(),
+                max_score: max,
+                smoothed: smooth.is_some(),
+                max_smoothed_score: max_smooth,
+                factors,
+                pixels_raised_over_low: raised,
+                note: None,
+            }
+        }
+    };
+    timings.coherent_s = t.elapsed().as_secs_f64();
 
     // 4. Segment.
     let t = Instant::now();
@@ -654,8 +693,9 @@ pub fn compare(
     } else {
         0.0
     };
-    let seg = defects::segment(
+    let seg = defects::segment_with_core(
         &scores,
+        plain_scores.as_deref(),
         width,
         height,
         settings.threshold_high as f32,
@@ -803,6 +843,7 @@ pub fn compare(
         anomaly_scale: ANOMALY_SCALE,
         azimuth,
         selection: situations_summary,
+        coherent,
         warnings,
         out_dir: out.path.clone(),
     };
@@ -831,6 +872,57 @@ pub fn compare(
     result.timings.write_s = t.elapsed().as_secs_f64();
     result.timings.total_s = t_start.elapsed().as_secs_f64();
     Ok(result)
+}
+
+/// The coherent score of a comparison (`summary.json` → `anomaly.coherent`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CoherentSummary {
+    /// Whether it joined the anomaly score.
+    pub used: bool,
+    /// Golden parts behind its null (at the pixel with the most).
+    pub parts: u32,
+    /// Situations behind each pixel's statistics (those of the first pass).
+    pub situations: usize,
+    /// Its largest value over the part.
+    pub max_score: f32,
+    /// Whether the smoothed per-situation score joined it (the model has
+    /// `smooth_scale`).
+    pub smoothed: bool,
+    /// The smoothed score's largest value.
+    pub max_smoothed_score: f32,
+    /// The factors both were multiplied by (`golden.json` → `score_factors`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub factors: Option<crate::golden::ScoreFactors>,
+    /// Pixels where it, not the per-situation score, set a score at or
+    /// over `threshold_low`.
+    pub pixels_raised_over_low: u64,
+    /// Why it was not used.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+impl CoherentSummary {
+    /// Not used: switched off (`inspection.coherent = false`) or a model
+    /// without the null (one part, or written before it existed).
+    fn absent(enabled: bool, explicit_thresholds: bool) -> Self {
+        Self {
+            used: false,
+            parts: 0,
+            situations: 0,
+            max_score: 0.0,
+            smoothed: false,
+            max_smoothed_score: 0.0,
+            factors: None,
+            pixels_raised_over_low: 0,
+            note: Some(if !enabled {
+                "inspection.coherent = false".to_string()
+            } else if explicit_thresholds {
+                "the profile writes threshold_high / threshold_low: they were chosen for the per-situation score alone, so the coherent and smoothed scores join only calibrated thresholds".to_string()
+            } else {
+                "the golden model has no coherent statistics (one part, or built before they existed; rebuild it to use them)".to_string()
+            }),
+        }
+    }
 }
 
 /// Which situations were scored, and how (in `summary.json`).
@@ -1211,6 +1303,197 @@ fn score_sparse(
         stats.extend(s);
     }
     Ok((acc, stats))
+}
+
+/// The golden spread of a plane: the stored one, or (a model written
+/// before the builder stored it) the same computed from M2.
+struct PlaneSpread<'a> {
+    golden: &'a GoldenModel,
+    model: &'a SpreadModel,
+    m2: Vec<f32>,
+    table: Vec<f64>,
+    extra: Vec<f32>,
+}
+
+impl<'a> PlaneSpread<'a> {
+    fn new(golden: &'a GoldenModel, model: &'a SpreadModel) -> Self {
+        Self {
+            golden,
+            model,
+            m2: Vec::new(),
+            table: Vec::new(),
+            extra: Vec::new(),
+        }
+    }
+
+    /// The spread of plane `i` (golden mean `mean`) into `out`.
+    fn spread(&mut self, i: usize, mean: &[f32], out: &mut [f32]) -> Result<(), CompareError> {
+        let g = self.golden;
+        if g.stored_spread_plane(i, out)? {
+            return Ok(());
+        }
+        let ch = g.header().channels as usize;
+        self.m2.resize(mean.len(), 0.0);
+        g.m2_plane(i, &mut self.m2)?;
+        let floors: Vec<[f64; 3]> = (0..ch).map(|k| g.info().floor_coefficients(i, k)).collect();
+        misregistration_variance(mean, g.header().width as usize, ch, &mut self.extra);
+        self.model
+            .spread_plane_with(mean, &self.m2, out, &mut self.table, &floors, &self.extra);
+        Ok(())
+    }
+}
+
+/// The sample's coherent statistics (`inspect::coherent`) over
+/// `situations` (those the first pass scored everywhere, with their
+/// gains in `stats`): every plane read once more, blended and warped as
+/// in the first pass.
+fn coherent_pass(
+    ctx: &SparseContext<'_>,
+    situations: &[usize],
+    stats: &[SituationScore],
+    inside: &[bool],
+    rank: usize,
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<(CoherentAccum, Option<Vec<f32>>), CompareError> {
+    let smooth_scale = ctx.golden.info().smooth_scale.as_deref();
+    let radii = coherent::SMOOTH_RADII_PX.to_vec();
+    let n_sit = ctx.golden.situation_count();
+    // A model's scales are per radius of this build: another count is
+    // another build's layout.
+    let smooth_scale = smooth_scale.filter(|s| s.len() == radii.len() * n_sit && !radii.is_empty());
+    let g = ctx.golden;
+    let h = g.header();
+    let ch = h.channels as usize;
+    let pixels = h.width as usize * h.height as usize;
+    let spp = pixels * ch;
+    let usable: Vec<usize> = situations
+        .iter()
+        .copied()
+        .filter(|&i| {
+            stats
+                .get(i)
+                .is_some_and(|st| !st.rejected && st.gain.is_finite() && st.gain > 0.0)
+        })
+        .collect();
+    let threads = rayon::current_num_threads().max(1);
+    let chunk = usable
+        .len()
+        .div_ceil(threads * CHUNKS_PER_THREAD)
+        .max(MIN_CHUNK);
+    let (w, h) = (h.width as usize, h.height as usize);
+    let parts: Vec<(CoherentAccum, Option<Vec<PixelAccum>>)> = usable
+        .par_chunks(chunk)
+        .map(|chunk| {
+            let mut acc = CoherentAccum::new(pixels);
+            let mut smooth: Option<Vec<PixelAccum>> = smooth_scale.map(|_| {
+                radii
+                    .iter()
+                    .map(|_| PixelAccum::new(pixels, rank))
+                    .collect()
+            });
+            let (mut z, mut sz) = (Vec::new(), Vec::new());
+            let mut decoded = vec![0f32; spp];
+            let mut cache = PlaneCache::new();
+            let mut warped = vec![0f32; spp];
+            let mut valid = Vec::new();
+            let mut plain = vec![0f32; spp];
+            let mut valid_plain = Vec::new();
+            let mut mean = vec![0f32; spp];
+            let mut spread = vec![0f32; spp];
+            let mut mean_spread = PlaneSpread::new(g, ctx.spread);
+            let mut decode_warp = |j: usize, buf: &mut [f32]| -> Result<(), CompareError> {
+                PlaneView::open(ctx.reader, j)?.decode_into(&mut decoded);
+                ctx.wmap.warp_slice(&decoded, ch, buf);
+                Ok(())
+            };
+            for &i in chunk {
+                if cancelled() {
+                    return Err(CompareError::Cancelled);
+                }
+                let recipe = ctx.blend.recipe(i);
+                cache.blend_into(recipe, &mut warped, &mut decode_warp)?;
+                ctx.wmap.validity(&warped, ch, &mut valid);
+                g.mean_plane(i, &mut mean)?;
+                mean_spread.spread(i, &mean, &mut spread)?;
+                let gain = stats[i].gain as f32;
+                if ctx.envelope && !recipe.is_single(i) {
+                    cache.blend_into(&Recipe::single(i), &mut plain, &mut decode_warp)?;
+                    ctx.wmap.validity(&plain, ch, &mut valid_plain);
+                    for ((w, &p), &m) in warped.iter_mut().zip(&plain).zip(&mean) {
+                        *w = envelope_value(p, *w, m * gain);
+                    }
+                    for (v, &vp) in valid.iter_mut().zip(&valid_plain) {
+                        *v = *v && vp;
+                    }
+                }
+                coherent::push_plane(
+                    &mut acc,
+                    &warped,
+                    &valid,
+                    Some(inside),
+                    &mean,
+                    &spread,
+                    ch,
+                    1.0 / gain,
+                    ctx.lim.at(i),
+                );
+                if let (Some(sms), Some(scales)) = (smooth.as_mut(), smooth_scale) {
+                    coherent::z_plane(
+                        &warped,
+                        &valid,
+                        Some(inside),
+                        &mean,
+                        &spread,
+                        ch,
+                        1.0 / gain,
+                        ctx.lim.at(i),
+                        &mut z,
+                    );
+                    coherent::detrend_affine(&mut z, w, h);
+                    for (r_idx, (&r, sm)) in radii.iter().zip(sms.iter_mut()).enumerate() {
+                        let scale = scales.get(r_idx * n_sit + i).copied().unwrap_or(0.0);
+                        if !(scale.is_finite() && scale > 0.0) {
+                            continue;
+                        }
+                        coherent::smoothed_z(&z, w, h, r, &mut sz);
+                        let inv = (1.0 / scale) as f32;
+                        for (p, &v) in sz.iter().enumerate() {
+                            if v.is_finite() {
+                                sm.push(p, v * inv, i as u32, f32::INFINITY);
+                            }
+                        }
+                    }
+                }
+            }
+            Ok((acc, smooth))
+        })
+        .collect::<Result<_, CompareError>>()?;
+    let mut acc = CoherentAccum::new(pixels);
+    let mut smooth: Option<Vec<PixelAccum>> = None;
+    for (a, sm) in &parts {
+        acc.merge(a);
+        if let Some(sm) = sm {
+            match smooth.as_mut() {
+                None => smooth = Some(sm.clone()),
+                Some(x) => {
+                    for (x, s) in x.iter_mut().zip(sm) {
+                        x.merge(s);
+                    }
+                }
+            }
+        }
+    }
+    // The largest over the radii.
+    let smooth = smooth.map(|accs| {
+        let mut out = accs[0].scores();
+        for a in &accs[1..] {
+            for (o, v) in out.iter_mut().zip(a.scores()) {
+                *o = o.max(v);
+            }
+        }
+        out
+    });
+    Ok((acc, smooth))
 }
 
 /// A defect pixel of the second pass: its index, offset from the centroid

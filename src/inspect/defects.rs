@@ -261,6 +261,38 @@ pub fn segment(
     closing_radius: u32,
     min_area_px: f64,
 ) -> Segmentation {
+    segment_with_core(
+        score,
+        None,
+        width,
+        height,
+        high,
+        low,
+        closing_radius,
+        min_area_px,
+    )
+}
+
+/// [`segment`] with the extended-region rule judged on `core_score`
+/// instead of `score` (same size): a comparison whose score also holds
+/// spatially smoothed evidence (`inspect::coherent`) counts core pixels on
+/// its unsmoothed per-situation score only, since a smoothed score is
+/// already a sum over a neighbourhood and its extent above `low` says
+/// nothing more.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "segment's inputs and the core score"
+)]
+pub fn segment_with_core(
+    score: &[f32],
+    core_score: Option<&[f32]>,
+    width: u32,
+    height: u32,
+    high: f32,
+    low: f32,
+    closing_radius: u32,
+    min_area_px: f64,
+) -> Segmentation {
     let w = width as usize;
     let over_low = GrayImage::from_fn(width, height, |x, y| {
         Luma([if score[y as usize * w + x as usize] > low {
@@ -281,7 +313,10 @@ pub fn segment(
     // of the 3×3 neighbourhood inside the image and above `low`).
     let h = height as usize;
     let mut core = vec![0usize; n_labels + 1];
-    let over = |x: usize, y: usize| score[y * w + x] > low;
+    let core_of = core_score
+        .filter(|c| c.len() == score.len())
+        .unwrap_or(score);
+    let over = |x: usize, y: usize| score[y * w + x] > low && core_of[y * w + x] > low;
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
             if (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| over(xx, yy))) {

@@ -14,6 +14,7 @@ pub use register::{
     register, register_with_angular, warp_rigid, warp_rigid_into,
 };
 
+pub mod coherent;
 pub mod compare;
 pub mod defects;
 pub mod deviation;

@@ -571,9 +571,14 @@ fn summary_json(
         "situations": r.selection,
         "situation_pass": r.situations.iter().map(|s| s.score.pass).collect::<Vec<_>>(),
         "anomaly": {
-            "score": "per pixel, the score_rank-th largest |z| over the lighting situations; z = (sample / gain - golden mean) / golden spread",
+            "score": if r.coherent.used {
+                "per pixel, the larger of the score_rank-th largest |z| over the lighting situations (z = (sample / gain - golden mean) / golden spread) and the coherent score (the pixel's whole angular response against how the golden parts differ; see coherent)"
+            } else {
+                "per pixel, the score_rank-th largest |z| over the lighting situations; z = (sample / gain - golden mean) / golden spread"
+            },
             "score_rank": i.score_rank,
             "max_score": max_score,
+            "coherent": r.coherent,
             "stored": "anomaly.png value = round(score x anomaly_scale), clamped to 65535",
             "clamped_px": clamped,
         },
