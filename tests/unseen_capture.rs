@@ -263,7 +263,17 @@ fn a_rig_without_a_profile_is_calibrated_from_its_golden_parts() {
     );
     let r_good = root.join("r-good");
     let o = compare(&golden, &good, &r_good);
-    assert_eq!(o.status.code(), Some(0), "good part: {}", text(&o));
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "good part: {}\nanomaly: {}",
+        text(&o),
+        std::fs::read_to_string(r_good.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .map(|v| v["anomaly"].to_string())
+            .unwrap_or_default()
+    );
     common::check_results(&r_good, 0);
     let sg = summary(&r_good);
     let t = &sg["thresholds"];

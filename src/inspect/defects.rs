@@ -148,6 +148,17 @@ pub const STAIN_MIN_NEAR_ZENITH: f64 = 0.2;
 /// reach 16; the edge lines seen on good parts are ragged and narrower.
 pub const EXTENDED_MIN_CORE_PX: usize = 16;
 
+/// Fewest pixels above `high` that seed a region on evidence the plain
+/// per-situation score does not hold (`segment_with_core`: the coherent and
+/// smoothed scores of `inspect::coherent`). Those scores answer for damage
+/// that spreads over tens to hundreds of pixels (stains, dull coatings,
+/// shallow dents); a lone pixel of them is a good part's own micro-texture
+/// against a null learned from a few parts (one good part of the unseen
+/// 12-bit test rig, `tests/unseen_capture.rs`: one pixel at 1.3 × the
+/// calibrated threshold, nothing else). A region with a plain seed, or
+/// with [`EXTENDED_MIN_CORE_PX`] core pixels, is kept as before.
+pub const EXTRA_SEED_MIN_PX: usize = 4;
+
 /// One connected region of the defect mask, in golden ABTF pixels.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Region {
@@ -278,7 +289,8 @@ pub fn segment(
 /// spatially smoothed evidence (`inspect::coherent`) counts core pixels on
 /// its unsmoothed per-situation score only, since a smoothed score is
 /// already a sum over a neighbourhood and its extent above `low` says
-/// nothing more.
+/// nothing more. Pixels over `high` in `score` but not in `core_score`
+/// seed a region only when it holds [`EXTRA_SEED_MIN_PX`] of them.
 #[allow(
     clippy::too_many_arguments,
     reason = "segment's inputs and the core score"
@@ -304,18 +316,28 @@ pub fn segment_with_core(
     let labels = label_regions(&over_low);
     let n_labels = labels.pixels().map(|p| p[0]).max().unwrap_or(0) as usize;
     let mut seeded = vec![false; n_labels + 1];
-    for (l, &s) in labels.pixels().zip(score) {
+    let core_of = core_score
+        .filter(|c| c.len() == score.len())
+        .unwrap_or(score);
+    // Seeds on the plain score; pixels above `high` on the extra scores
+    // alone seed a region only when there are enough of them.
+    let mut extra = vec![0usize; n_labels + 1];
+    for ((l, &s), &c) in labels.pixels().zip(score).zip(core_of) {
         if s > high {
-            seeded[l[0] as usize] = true;
+            if c > high {
+                seeded[l[0] as usize] = true;
+            } else {
+                extra[l[0] as usize] += 1;
+            }
         }
+    }
+    for (s, &e) in seeded.iter_mut().zip(&extra) {
+        *s |= e >= EXTRA_SEED_MIN_PX;
     }
     // Extended faint regions: count each label's core pixels (every pixel
     // of the 3×3 neighbourhood inside the image and above `low`).
     let h = height as usize;
     let mut core = vec![0usize; n_labels + 1];
-    let core_of = core_score
-        .filter(|c| c.len() == score.len())
-        .unwrap_or(score);
     let over = |x: usize, y: usize| score[y * w + x] > low && core_of[y * w + x] > low;
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
@@ -545,6 +567,30 @@ mod tests {
         assert_eq!(seg.mask.get_pixel(30, 10)[0], 0, "unseeded blob");
         assert_eq!(seg.mask.get_pixel(10, 10)[0], 255);
         assert!(seg.mask.pixels().all(|p| p[0] == 0 || p[0] == 255));
+    }
+
+    #[test]
+    fn a_lone_pixel_of_extra_evidence_seeds_nothing() {
+        // Combined score: three specks over high (1, 3 and 4 pixels) and a
+        // blob whose plain score is over high at one pixel.
+        let plain = image(40, 20, |x, y| if (x, y) == (30, 10) { 8.0 } else { 0.5 });
+        let combined = image(40, 20, |x, y| {
+            let speck1 = (x, y) == (5, 5);
+            let speck3 = (14..17).contains(&x) && y == 5;
+            let speck4 = (5..7).contains(&x) && (14..16).contains(&y);
+            let blob = (29..32).contains(&x) && (9..12).contains(&y);
+            if speck1 || speck3 || speck4 || blob { 8.0 } else { 0.5 }
+        });
+        let seg = segment_with_core(&combined, Some(&plain), 40, 20, 6.0, 3.0, 0, 1.0);
+        let at = |x, y| seg.mask.get_pixel(x, y)[0];
+        assert_eq!(at(5, 5), 0, "one extra pixel");
+        assert_eq!(at(15, 5), 0, "three extra pixels");
+        assert_eq!(at(5, 14), 255, "{EXTRA_SEED_MIN_PX} extra pixels");
+        assert_eq!(at(30, 10), 255, "plain seed");
+        assert_eq!(seg.regions.len(), 2);
+        // Without a plain score every pixel over high seeds, as before.
+        let seg = segment(&combined, 40, 20, 6.0, 3.0, 0, 1.0);
+        assert_eq!(seg.regions.len(), 4);
     }
 
     #[test]
