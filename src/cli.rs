@@ -93,20 +93,35 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
-    /// Learn (or extend) a golden model from good parts.
+    /// Learn (or extend) a golden model from good parts; every change is
+    /// logged in the model's audit.csv (docs/golden-format.md).
     Golden {
         /// The golden model folder.
         #[arg(long)]
         out: PathBuf,
         /// Good parts' ABTF files; all are registered to the first.
-        #[arg(required = true)]
+        #[arg(required_unless_present = "remove")]
         parts: Vec<PathBuf>,
-        /// Add the parts to the existing model at --out instead of creating one.
-        #[arg(long)]
+        /// Add the parts to the existing model at --out instead of creating
+        /// one. Each part is compared with the model first; one that does
+        /// not pass is refused unless --force (with --reason).
+        #[arg(long, conflicts_with = "remove")]
         extend: bool,
-        /// Replace an existing model at --out.
-        #[arg(long, conflicts_with = "extend")]
+        /// Replace an existing model at --out (its audit log is kept).
+        #[arg(long, conflicts_with_all = ["extend", "remove"])]
         replace: bool,
+        /// --extend: add parts that fail (or cannot be judged) against the
+        /// current model anyway; needs --reason.
+        #[arg(long, requires = "extend")]
+        force: bool,
+        /// Why (recorded in the audit log): required with --force for a part
+        /// that did not pass, optional otherwise.
+        #[arg(long, value_name = "TEXT")]
+        reason: Option<String>,
+        /// Take the part with this part id (or ABTF path) out of the model
+        /// (rebuilt from the other parts' files); repeatable.
+        #[arg(long, value_name = "ID")]
+        remove: Vec<String>,
         /// Profile for the noise model (default: the profile named in the first part).
         #[arg(long)]
         profile: Option<String>,
@@ -138,6 +153,13 @@ enum Command {
         /// Replace --out even when it is not a results folder of compare.
         #[arg(long)]
         force: bool,
+        /// History database to record the inspection in (default: the
+        /// workspace's reports/history.sqlite, the station's).
+        #[arg(long, value_name = "PATH", conflicts_with = "no_history")]
+        history: Option<PathBuf>,
+        /// Do not record the inspection in a history database.
+        #[arg(long)]
+        no_history: bool,
     },
     /// Accuracy benchmark on the virtual rig: multi-light against two single-image baselines.
     Eval(abtf_inspect::eval::EvalArgs),
@@ -298,9 +320,15 @@ fn run(cli: Cli) -> Result<Outcome> {
             parts,
             extend,
             replace,
+            force,
+            reason,
+            remove,
             profile,
         } => {
             let out = golden_output(&out)?;
+            if !remove.is_empty() {
+                return remove_golden_parts(&out, &remove, reason.as_deref());
+            }
             refuse_duplicate_parts(&parts, extend.then_some(out.as_path()))?;
             let (profile, source) = match profile {
                 Some(p) => (load_profile(&p)?, format!("--profile {p}")),
@@ -312,13 +340,18 @@ fn run(cli: Cli) -> Result<Outcome> {
                 source,
             });
             opts.replace = replace;
+            opts.audit.reason = reason.clone().unwrap_or_default();
+            if extend {
+                opts.audit.verdicts = judge_before_extending(&out, &parts, force, reason.as_deref())?;
+            }
             let r = if extend {
                 extend_golden(&out, &parts, &opts)?
             } else {
                 build_golden(&parts, &out, &opts)?
             };
+            let version = abtf_inspect::golden::audit::version_of(&r.path).unwrap_or_default();
             println!(
-                "golden model {}: {} parts ({} added), {} situations, {}×{}×{}, in {:.2} s",
+                "golden model {}: {} parts ({} added), {} situations, {}×{}×{}, in {:.2} s; version {}",
                 r.path.display(),
                 r.part_count,
                 r.added.len(),
@@ -326,7 +359,8 @@ fn run(cli: Cli) -> Result<Outcome> {
                 r.width,
                 r.height,
                 r.channels,
-                r.seconds
+                r.seconds,
+                abtf_inspect::golden::audit::short_version(&version)
             );
             Ok(Outcome::Ok)
         }
@@ -338,6 +372,8 @@ fn run(cli: Cli) -> Result<Outcome> {
             situations,
             coarse_to_fine,
             force,
+            history,
+            no_history,
         } => {
             let mut profile = match profile {
                 Some(p) => load_profile(&p)?,
@@ -351,6 +387,10 @@ fn run(cli: Cli) -> Result<Outcome> {
                 profile.inspection.coarse_to_fine = true;
             }
             let result = compare_part(&golden, &sample, &profile, &out, force)?;
+            if !no_history {
+                let db = history.unwrap_or_else(abtf_inspect::history::default_db_path);
+                record_history(&db, &golden, &profile, &result);
+            }
             match result.verdict {
                 Verdict::Pass => Ok(Outcome::Ok),
                 Verdict::Fail => Ok(Outcome::Fail),
@@ -557,6 +597,195 @@ fn refuse_duplicate_parts(parts: &[PathBuf], extend: Option<&Path>) -> Result<()
         seen.push((part.clone(), real, crc));
     }
     Ok(())
+}
+
+/// `compare`'s row in the history database (what the station records
+/// too). A history that cannot be written is a warning, never a changed
+/// verdict or exit status; the journal beside the database keeps the row
+/// when the database is busy (`history::record_durably`).
+fn record_history(db: &Path, golden: &Path, profile: &Profile, r: &CompareResult) {
+    use abtf_inspect::history::{HistoryRecord, Recorded, record_durably};
+    let summary = r.out_dir.join("summary.json");
+    let s: serde_json::Value = std::fs::read(&summary)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    let text = |v: &serde_json::Value| v.as_str().unwrap_or_default().to_string();
+    let golden_abs = std::fs::canonicalize(golden).unwrap_or_else(|_| golden.to_path_buf());
+    let out_abs = std::fs::canonicalize(&r.out_dir).unwrap_or_else(|_| r.out_dir.clone());
+    let record = HistoryRecord {
+        id: 0,
+        part_id: text(&s["sample"]["part_id"]),
+        time_utc: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+        profile: profile.name.clone(),
+        golden: golden_abs.display().to_string(),
+        verdict: r.verdict.name().to_string(),
+        defect_count: r.defects.len() as u32,
+        report_path: String::new(),
+        compare_dir: out_abs.display().to_string(),
+        golden_version: text(&s["golden"]["version"]),
+    };
+    match record_durably(db, &record) {
+        Ok(Recorded::Stored(_)) => {}
+        Ok(Recorded::Journaled { error, journal }) => eprintln!(
+            "warning: history: {error}; the row waits in {} for the next open",
+            journal.display()
+        ),
+        Err(e) => eprintln!("warning: history not recorded: {e}"),
+    }
+}
+
+/// `golden --extend`: each part's verdict against the model as it is now
+/// (compared into a temporary folder that is removed after). A part that
+/// does not pass is refused unless `force` with a reason: the model would
+/// learn its defect and pass it from then on.
+fn judge_before_extending(
+    golden: &Path,
+    parts: &[PathBuf],
+    force: bool,
+    reason: Option<&str>,
+) -> Result<Vec<(PathBuf, String)>> {
+    let model = abtf_inspect::golden::GoldenModel::open(golden)?;
+    let version = abtf_inspect::golden::audit::short_version(model.version()).to_string();
+    drop(model);
+    let mut verdicts = Vec::new();
+    let mut refused = Vec::new();
+    for (i, part) in parts.iter().enumerate() {
+        let tmp = std::env::temp_dir().join(format!(
+            "abtf-inspect-golden-check-{}-{i}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let profile = profile_of_golden(golden, part)?;
+        let opts = CompareOptions::from_profile(&profile);
+        let outcome = compare(golden, part, &profile, &tmp, &opts);
+        let _ = std::fs::remove_dir_all(&tmp);
+        let (verdict, why) = match outcome {
+            Ok(r) => {
+                let why = match r.verdict {
+                    Verdict::Pass => String::new(),
+                    Verdict::Fail => {
+                        let list: Vec<String> = r
+                            .defects
+                            .iter()
+                            .take(3)
+                            .map(|d| format!("{} {:.2} mm²", d.class.name(), d.area_mm2))
+                            .collect();
+                        format!("FAIL ({} defects: {})", r.defects.len(), list.join(", "))
+                    }
+                    Verdict::Invalid => format!(
+                        "no verdict ({})",
+                        r.evidence.cause.as_deref().unwrap_or("too little was scored")
+                    ),
+                };
+                (r.verdict.name().to_string(), why)
+            }
+            Err(e) => ("unknown".to_string(), format!("could not be compared ({e:#})")),
+        };
+        if verdict != "pass" {
+            eprintln!("{}: {why} against golden version {version}", part.display());
+            refused.push(format!("{}: {why}", part.display()));
+        }
+        verdicts.push((part.clone(), verdict));
+    }
+    if !refused.is_empty() {
+        if !force {
+            bail!(
+                "{} of {} parts did not pass against {} (version {version}): {}; adding them would teach the model their defects. To add them anyway: --force --reason TEXT (recorded in {})",
+                refused.len(),
+                parts.len(),
+                golden.display(),
+                refused.join("; "),
+                golden.join(abtf_inspect::golden::AUDIT_FILE).display()
+            );
+        }
+        if reason.is_none_or(|r| r.trim().len() < 3) {
+            bail!(
+                "--force adds parts that did not pass: say why with --reason TEXT (recorded in {})",
+                golden.join(abtf_inspect::golden::AUDIT_FILE).display()
+            );
+        }
+    }
+    Ok(verdicts)
+}
+
+/// `golden --remove ID`: the model rebuilt from its other parts' ABTF
+/// files (the exact model of those parts, as if the removed one had never
+/// been added), the removal logged.
+fn remove_golden_parts(golden: &Path, remove: &[String], reason: Option<&str>) -> Result<Outcome> {
+    use abtf_inspect::golden::GoldenModel;
+    let model = GoldenModel::open(golden)?;
+    let before = model.version().to_string();
+    let mut removed = Vec::new();
+    let mut keep = Vec::new();
+    for p in model.parts() {
+        let hit = remove
+            .iter()
+            .any(|r| *r == p.part_id || Path::new(r) == Path::new(&p.path));
+        if hit {
+            removed.push((p.part_id.clone(), p.path.clone()));
+        } else {
+            keep.push(PathBuf::from(&p.path));
+        }
+    }
+    for r in remove {
+        if !removed.iter().any(|(id, path)| id == r || path == r) {
+            let ids: Vec<&str> = model.parts().iter().map(|p| p.part_id.as_str()).collect();
+            bail!(
+                "{}: holds no part {r:?} (it holds {})",
+                golden.display(),
+                ids.join(", ")
+            );
+        }
+    }
+    if keep.is_empty() {
+        bail!(
+            "{}: removing {} would leave no part; build a new model instead",
+            golden.display(),
+            remove.join(", ")
+        );
+    }
+    let missing: Vec<String> = keep
+        .iter()
+        .filter(|p| !p.is_file())
+        .map(|p| p.display().to_string())
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "{}: the model is rebuilt from its other parts' files, and these are gone: {}",
+            golden.display(),
+            missing.join(", ")
+        );
+    }
+    let settings = model.info().settings.clone();
+    let profile = match &settings {
+        Some(s) => Profile::from_toml_str(&s.profile_toml, &golden.join("golden.json"))
+            .with_context(|| format!("the settings recorded in {}", golden.display()))?,
+        None => profile_of_part(&keep[0])?.0,
+    };
+    drop(model);
+    let mut opts = GoldenOptions::from_profile(&profile);
+    if settings.is_some() {
+        opts.settings = settings;
+    }
+    opts.replace = true;
+    opts.audit.removed = removed.clone();
+    opts.audit.reason = reason.unwrap_or_default().to_string();
+    let r = build_golden(&keep, golden, &opts)?;
+    let after = abtf_inspect::golden::audit::version_of(&r.path).unwrap_or_default();
+    println!(
+        "golden model {}: removed {}; {} parts now, version {} (was {})",
+        r.path.display(),
+        removed
+            .iter()
+            .map(|(id, _)| id.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
+        r.part_count,
+        abtf_inspect::golden::audit::short_version(&after),
+        abtf_inspect::golden::audit::short_version(&before)
+    );
+    Ok(Outcome::Ok)
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {

@@ -47,6 +47,9 @@ enum JournalEntry {
         defect_count: u32,
         report_path: String,
         compare_dir: String,
+        /// The golden model's version (absent in journals of older builds).
+        #[serde(default)]
+        golden_version: String,
     },
     /// The report path of the inspection of `compare_dir`.
     ReportPath {
@@ -115,6 +118,7 @@ fn record_durably_with(
                     defect_count: r.defect_count,
                     report_path: r.report_path.clone(),
                     compare_dir: r.compare_dir.clone(),
+                    golden_version: r.golden_version.clone(),
                 },
             )?;
             Ok(Recorded::Journaled { error, journal })
@@ -178,7 +182,8 @@ pub struct HistoryArgs {
     /// The history database (default: reports/history.sqlite).
     #[arg(long)]
     pub db: Option<PathBuf>,
-    /// Only rows whose part id, verdict, profile or golden model contain this.
+    /// Only rows whose part id, verdict, profile, golden model or golden
+    /// version contain this.
     #[arg(long)]
     pub filter: Option<String>,
 }
@@ -219,6 +224,9 @@ pub struct HistoryRecord {
     pub report_path: String,
     /// The compare results folder.
     pub compare_dir: String,
+    /// The golden model's version the verdict was made against
+    /// (`golden::audit`, a content hash); empty in rows of older builds.
+    pub golden_version: String,
 }
 
 /// Which rows to list.
@@ -236,7 +244,7 @@ impl HistoryFilter {
     pub fn matches(&self, r: &HistoryRecord) -> bool {
         let t = self.text.trim().to_lowercase();
         t.is_empty()
-            || [&r.part_id, &r.verdict, &r.profile, &r.golden]
+            || [&r.part_id, &r.verdict, &r.profile, &r.golden, &r.golden_version]
                 .iter()
                 .any(|f| f.to_lowercase().contains(&t))
     }
@@ -260,6 +268,11 @@ const SCHEMA: &str = "CREATE TABLE IF NOT EXISTS inspections (
     compare_dir TEXT NOT NULL DEFAULT ''
 );
 CREATE INDEX IF NOT EXISTS inspections_time ON inspections(time_utc);";
+
+/// Columns added after the first schema, each with its definition: added to
+/// an older database when it is opened for writing, read as empty from an
+/// older database opened read-only.
+const ADDED_COLUMNS: [(&str, &str); 1] = [("golden_version", "TEXT NOT NULL DEFAULT ''")];
 
 fn map_err(path: &Path, e: rusqlite::Error) -> HistoryError {
     use rusqlite::ErrorCode;
@@ -363,6 +376,7 @@ impl History {
                         defect_count,
                         report_path,
                         compare_dir,
+                        golden_version,
                     } => {
                         let exists: i64 = tx
                             .query_row(
@@ -373,9 +387,9 @@ impl History {
                             .map_err(e)?;
                         if exists == 0 {
                             tx.execute(
-                                "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir)
-                                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
-                                params![part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir],
+                                "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir, golden_version)
+                                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                                params![part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir, golden_version],
                             )
                             .map_err(e)?;
                         }
@@ -432,8 +446,33 @@ impl History {
                 .query_row("PRAGMA journal_mode=WAL", [], |r| r.get(0))
                 .map_err(e)?;
             self.conn.execute_batch(SCHEMA).map_err(e)?;
+            for (name, def) in ADDED_COLUMNS {
+                if !self.has_column(name)? {
+                    self.conn
+                        .execute_batch(&format!(
+                            "ALTER TABLE inspections ADD COLUMN {name} {def}"
+                        ))
+                        .map_err(e)?;
+                }
+            }
         }
         Ok(())
+    }
+
+    /// Whether the inspections table has column `name` (older databases
+    /// lack the ones in [`ADDED_COLUMNS`]).
+    fn has_column(&self, name: &str) -> Result<bool, HistoryError> {
+        let e = |e| map_err(&self.path, e);
+        let mut stmt = self
+            .conn
+            .prepare("SELECT name FROM pragma_table_info('inspections')")
+            .map_err(e)?;
+        let names = stmt
+            .query_map([], |r| r.get::<_, String>(0))
+            .map_err(e)?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(e)?;
+        Ok(names.iter().any(|n| n == name))
     }
 
     /// The database file.
@@ -447,8 +486,8 @@ impl History {
         let e = |e| map_err(&path, e);
         let tx = self.conn.transaction().map_err(e)?;
         tx.execute(
-            "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+            "INSERT INTO inspections (part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir, golden_version)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
             params![
                 r.part_id,
                 r.time_utc,
@@ -457,7 +496,8 @@ impl History {
                 r.verdict,
                 r.defect_count,
                 r.report_path,
-                r.compare_dir
+                r.compare_dir,
+                r.golden_version
             ],
         )
         .map_err(e)?;
@@ -496,15 +536,22 @@ impl History {
         } else {
             filter.limit as i64
         };
+        // An older database opened read-only has no golden_version.
+        let version = if self.has_column("golden_version")? {
+            "golden_version"
+        } else {
+            "''"
+        };
         let mut stmt = self
             .conn
-            .prepare(
-                "SELECT id, part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir
+            .prepare(&format!(
+                "SELECT id, part_id, time_utc, profile, golden, verdict, defect_count, report_path, compare_dir, {version}
                  FROM inspections
                  WHERE part_id LIKE ?1 ESCAPE '\\' OR verdict LIKE ?1 ESCAPE '\\'
                     OR profile LIKE ?1 ESCAPE '\\' OR golden LIKE ?1 ESCAPE '\\'
-                 ORDER BY time_utc DESC, id DESC LIMIT ?2",
-            )
+                    OR {version} LIKE ?1 ESCAPE '\\'
+                 ORDER BY time_utc DESC, id DESC LIMIT ?2"
+            ))
             .map_err(e)?;
         let rows = stmt
             .query_map(params![pattern, limit], |r| {
@@ -518,6 +565,7 @@ impl History {
                     defect_count: r.get(6)?,
                     report_path: r.get(7)?,
                     compare_dir: r.get(8)?,
+                    golden_version: r.get(9)?,
                 })
             })
             .map_err(e)?;
@@ -538,7 +586,7 @@ fn escape_like(s: &str) -> String {
 }
 
 /// The CSV header of [`write_csv`].
-pub const CSV_HEADER: [&str; 9] = [
+pub const CSV_HEADER: [&str; 11] = [
     "id",
     "part_id",
     "time_utc",
@@ -548,10 +596,34 @@ pub const CSV_HEADER: [&str; 9] = [
     "defect_count",
     "report_path",
     "compare_dir",
+    "golden_version",
+    "golden_is_current",
 ];
+
+/// The version each golden model folder has now (`None`: it cannot be
+/// opened), looked up once per folder.
+#[derive(Debug, Default)]
+pub struct CurrentVersions(std::collections::HashMap<String, Option<String>>);
+
+impl CurrentVersions {
+    /// Whether `r` was judged against the version its golden model has now:
+    /// `Some(true)` same, `Some(false)` a different one, `None` unknown (no
+    /// version recorded, or the model cannot be read now).
+    pub fn is_current(&mut self, r: &HistoryRecord) -> Option<bool> {
+        if r.golden_version.is_empty() {
+            return None;
+        }
+        let now = self
+            .0
+            .entry(r.golden.clone())
+            .or_insert_with(|| crate::golden::audit::version_of(Path::new(&r.golden)).ok());
+        now.as_ref().map(|v| *v == r.golden_version)
+    }
+}
 
 /// Write `records` as CSV (header row first).
 pub fn write_csv<W: Write>(out: W, records: &[HistoryRecord]) -> Result<(), csv::Error> {
+    let mut current = CurrentVersions::default();
     let mut w = csv::Writer::from_writer(out);
     w.write_record(CSV_HEADER)?;
     for r in records {
@@ -567,6 +639,13 @@ pub fn write_csv<W: Write>(out: W, records: &[HistoryRecord]) -> Result<(), csv:
             r.defect_count.to_string(),
             r.report_path.clone(),
             r.compare_dir.clone(),
+            r.golden_version.clone(),
+            match current.is_current(r) {
+                Some(true) => "yes",
+                Some(false) => "no",
+                None => "",
+            }
+            .to_string(),
         ])?;
     }
     w.flush()?;
@@ -574,14 +653,20 @@ pub fn write_csv<W: Write>(out: W, records: &[HistoryRecord]) -> Result<(), csv:
 }
 
 /// `abtf-inspect history`: print the history (a table, or CSV with `--csv`).
+/// A database that does not exist yet is an empty history (nothing was
+/// inspected here): the header only, exit 0.
 pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
     let path = args.db.clone().unwrap_or_else(default_db_path);
-    let h = History::open_existing(&path)?;
-    let filter = HistoryFilter {
-        text: args.filter.clone().unwrap_or_default(),
-        limit: 0,
+    let rows = if path.exists() {
+        let h = History::open_existing(&path)?;
+        let filter = HistoryFilter {
+            text: args.filter.clone().unwrap_or_default(),
+            limit: 0,
+        };
+        h.list(&filter)?
+    } else {
+        Vec::new()
     };
-    let rows = h.list(&filter)?;
     let stdout = std::io::stdout();
     let io = |source: std::io::Error| HistoryError::Io {
         path: PathBuf::from("<stdout>"),
@@ -598,22 +683,33 @@ pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
     } else {
         // Part ids are anyone's text: control characters shown escaped.
         let esc = crate::textsafe::escape_control;
+        let mut current = CurrentVersions::default();
         let mut out = stdout.lock();
         writeln!(
             out,
-            "{:<20} {:<20} {:<8} {:<5} {:>7}  report",
-            "time (UTC)", "part", "profile", "verd.", "defects"
+            "{:<20} {:<20} {:<8} {:<5} {:>7}  {:<10} report",
+            "time (UTC)", "part", "profile", "verd.", "defects", "golden"
         )
         .map_err(io)?;
+        let mut older = 0usize;
         for r in &rows {
+            let version = match (r.golden_version.as_str(), current.is_current(r)) {
+                ("", _) => "-".to_string(),
+                (v, Some(false)) => {
+                    older += 1;
+                    format!("{}*", crate::golden::audit::short_version(v))
+                }
+                (v, _) => crate::golden::audit::short_version(v).to_string(),
+            };
             writeln!(
                 out,
-                "{:<20} {:<20} {:<8} {:<5} {:>7}  {}",
+                "{:<20} {:<20} {:<8} {:<5} {:>7}  {:<10} {}",
                 esc(&r.time_utc),
                 esc(&r.part_id),
                 esc(&r.profile),
                 esc(&r.verdict.to_uppercase()),
                 r.defect_count,
+                version,
                 if r.report_path.is_empty() {
                     "-".to_string()
                 } else {
@@ -622,7 +718,23 @@ pub fn run_cli(args: &HistoryArgs) -> Result<(), HistoryError> {
             )
             .map_err(io)?;
         }
-        writeln!(out, "{} inspections in {}", rows.len(), path.display()).map_err(io)?;
+        if older > 0 {
+            writeln!(
+                out,
+                "* {older} verdict(s) made against an earlier version of their golden model (it changed since)"
+            )
+            .map_err(io)?;
+        }
+        if path.exists() {
+            writeln!(out, "{} inspections in {}", rows.len(), path.display()).map_err(io)?;
+        } else {
+            writeln!(
+                out,
+                "0 inspections: no history database at {} yet",
+                path.display()
+            )
+            .map_err(io)?;
+        }
     }
     Ok(())
 }
@@ -642,6 +754,7 @@ mod tests {
             defect_count: u32::from(verdict == "fail"),
             report_path: String::new(),
             compare_dir: "c".into(),
+            golden_version: String::new(),
         }
     }
 
@@ -809,6 +922,7 @@ mod tests {
                 defect_count: r.defect_count,
                 report_path: String::new(),
                 compare_dir: r.compare_dir.clone(),
+                golden_version: String::new(),
             },
         )
         .unwrap();

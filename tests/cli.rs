@@ -372,6 +372,8 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
         s(&bad),
         "--out",
         s(&p("cmp-bad")),
+        "--history",
+        s(&p("h.sqlite")),
     ]);
     assert_eq!(
         o.status.code(),
@@ -402,6 +404,8 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
         s(&fine),
         "--out",
         s(&p("cmp-fine")),
+        "--history",
+        s(&p("h.sqlite")),
     ]);
     assert_eq!(
         o.status.code(),
@@ -410,6 +414,33 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
         text(&o)
     );
     check_results(&p("cmp-fine"), 0);
+
+    // Both inspections are in the history, with the golden version.
+    let o = run(&["history", "--db", s(&p("h.sqlite")), "--csv"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = String::from_utf8_lossy(&o.stdout).to_string();
+    let version = serde_json::from_str::<serde_json::Value>(
+        &std::fs::read_to_string(p("cmp-fine").join("summary.json")).unwrap(),
+    )
+    .unwrap()["golden"]["version"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(version.len(), 16, "{version}");
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    assert!(csv.lines().next().unwrap().ends_with("golden_version,golden_is_current"));
+    for verdict in ["fail", "pass"] {
+        assert!(
+            csv.lines()
+                .any(|l| l.contains(&format!(",{verdict},")) && l.contains(&format!("{version},yes"))),
+            "{verdict}: {csv}"
+        );
+    }
+    // No database yet: an empty history, exit 0.
+    let o = run(&["history", "--db", s(&p("none.sqlite"))]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("0 inspections"), "{}", text(&o));
+    assert!(!p("none.sqlite").exists(), "listing creates nothing");
 
     // A part of another product does not register: exit 2, no verdict.
     let other = p("other.toml");

@@ -277,7 +277,9 @@ fn symlinked_outputs_are_resolved_and_said() {
     assert!(o.status.success(), "{}", text(&o));
     let glink = root.path().join("glink");
     std::os::unix::fs::symlink(&model, &glink).unwrap();
-    let o = run(&["golden", "--extend", "--out", s(&glink), s(&f.bad)]);
+    let o = run(&[
+        "golden", "--extend", "--out", s(&glink), s(&f.bad), "--force", "--reason", "a second part, whatever it is",
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("symbolic link"), "{}", text(&o));
     assert!(
@@ -560,10 +562,82 @@ fn interrupts_remove_temporaries_and_stale_ones_are_swept() {
     let stale_dir = root.path().join(".model.tmp-2147483632-3");
     std::fs::create_dir(&stale_dir).unwrap();
     std::fs::write(stale_dir.join("mean.abtf"), b"x").unwrap();
-    let o = run(&["golden", "--extend", "--out", s(&model), s(&f.bad)]);
+    let o = run(&[
+        "golden", "--extend", "--out", s(&model), s(&f.bad), "--force", "--reason", "a second part, whatever it is",
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("interrupted run"), "{}", text(&o));
     assert!(!stale_dir.exists());
+}
+
+/// Golden model integrity (issue 16, item 1): an extension judges each
+/// part first, a failing one needs --force and a reason, every change is
+/// in audit.csv with the versions, and a part can be taken out again.
+#[test]
+fn a_failing_part_joins_the_golden_model_only_on_purpose_and_is_logged() {
+    let f = fixture();
+    let root = tempfile::tempdir().unwrap();
+    let model = root.path().join("model");
+    let o = run(&["golden", "--out", s(&model), s(&f.good)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v0 = json(&model.join("golden.json"));
+    let audit = || std::fs::read_to_string(model.join("audit.csv")).unwrap_or_default();
+    let log0 = audit();
+    assert_eq!(log0.lines().count(), 2, "header and one build row:\n{log0}");
+    assert!(log0.lines().nth(1).unwrap().contains(",build,fine,"), "{log0}");
+    // The damaged part is refused, naming its verdict; nothing changes.
+    fails(
+        &["golden", "--extend", "--out", s(&model), s(&f.bad)],
+        &["bad.abtf", "FAIL", "did not pass", "--force --reason"],
+    );
+    fails(
+        &["golden", "--extend", "--out", s(&model), s(&f.bad), "--force"],
+        &["--reason"],
+    );
+    assert_eq!(json(&model.join("golden.json")), v0, "model unchanged");
+    assert_eq!(audit(), log0, "log unchanged");
+    // On purpose, with a reason: added, and the log says so.
+    let o = run(&[
+        "golden", "--extend", "--out", s(&model), s(&f.bad), "--force", "--reason",
+        "customer accepts this dent",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("version "), "{}", text(&o));
+    let log1 = audit();
+    assert!(log1.starts_with(&log0), "append-only:\n{log0}\n---\n{log1}");
+    let row: Vec<&str> = log1.lines().nth(2).unwrap().split(',').collect();
+    assert_eq!(&row[1..3], &["extend", "bad"], "{log1}");
+    assert_eq!(row[4], "fail");
+    assert_eq!(row[5], "customer accepts this dent");
+    assert!(row[6].starts_with("cli"), "{log1}");
+    assert_ne!(row[7], row[8], "versions before and after differ");
+    // compare names the version it judged against.
+    let cmp = root.path().join("cmp");
+    let o = run(&[
+        "compare", "--golden", s(&model), "--sample", s(&f.good), "--out", s(&cmp),
+        "--no-history",
+    ]);
+    assert!(o.status.code().is_some_and(|c| c < 2), "{}", text(&o));
+    assert_eq!(json(&cmp.join("summary.json"))["golden"]["version"], row[8]);
+    // Taken out again: logged, and the model holds the first part only.
+    fails(
+        &["golden", "--remove", "nobody", "--out", s(&model)],
+        &["holds no part", "nobody", "fine, bad"],
+    );
+    let o = run(&[
+        "golden", "--remove", "bad", "--out", s(&model), "--reason", "dent after all",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(json(&model.join("golden.json"))["part_count"], 1);
+    let log2 = audit();
+    assert!(log2.starts_with(&log1));
+    assert!(log2.lines().nth(3).unwrap().contains(",remove,bad,"), "{log2}");
+    // A damaged log is an error naming it, not an empty history.
+    std::fs::write(model.join("audit.csv"), "time_utc,action\n").unwrap();
+    fails(
+        &["compare", "--golden", s(&model), "--sample", s(&f.good), "--out", s(&cmp), "--no-history"],
+        &["audit.csv", "line 1"],
+    );
 }
 
 #[test]

@@ -41,6 +41,9 @@ fn golden() -> GoldenSummary {
             "GOOD-REF-2".into(),
             "GOOD-REF-3".into(),
         ],
+        version: "0123456789abcdef".into(),
+        part_verdicts: vec!["-".into(), "-".into(), "-".into()],
+        audit_tail: vec![],
     }
 }
 
@@ -83,6 +86,8 @@ fn outcome(pass: bool) -> Outcome {
                     theta_deg: 85.5,
                     phi_deg: 315.0,
                     response: response(0),
+                    bbox: (20, 30, 40, 8),
+                    centroid: (40.0, 34.0),
                 },
                 DefectRow {
                     id: 2,
@@ -92,6 +97,8 @@ fn outcome(pass: bool) -> Outcome {
                     theta_deg: 4.5,
                     phi_deg: 135.0,
                     response: response(4),
+                    bbox: (90, 80, 10, 10),
+                    centroid: (95.0, 85.0),
                 },
             ]
         },
@@ -102,6 +109,11 @@ fn outcome(pass: bool) -> Outcome {
         phis,
         seconds: 0.3,
         warnings: vec![],
+        golden_version: "0123456789abcdef".into(),
+        mm_per_px: 0.1,
+        size_px: (128, 128),
+        threshold: 6.0,
+        reopened: false,
     }
 }
 
@@ -223,6 +235,7 @@ fn history_screen_filtered() {
         defect_count: u32::from(verdict == "fail"),
         report_path: report.into(),
         compare_dir: String::new(),
+        golden_version: String::new(),
     };
     update(
         &mut a,
@@ -382,7 +395,11 @@ fn end_to_end_in_tmux() {
     let long = Duration::from_secs(120);
     tmux.wait_for("Profile default", long);
     // Quick profile, then a golden model from good parts.
+    // F2 opens the list of profiles; ↓ and Enter take the next one.
     tmux.send(&["F2"]);
+    tmux.wait_for("Profile (● = current)", long);
+    tmux.send(&["Down"]);
+    tmux.send(&["Enter"]);
     tmux.wait_for("Profile quick", long);
     tmux.send(&["F4"]);
     tmux.wait_for("B  build a new model", long);
@@ -407,6 +424,13 @@ fn end_to_end_in_tmux() {
     tmux.send(&["F6"]);
     let screen = tmux.wait_for("report written", long);
     assert!(screen.contains("index.html"), "{screen}");
+    // F7 on the FAIL asks why before anything joins the golden model;
+    // Esc leaves the model as it is.
+    tmux.send(&["F7"]);
+    let screen = tmux.wait_for("Confirm: add a part that did not pass", long);
+    assert!(screen.contains("Type why"), "{screen}");
+    tmux.send(&["Escape"]);
+    tmux.wait_for("not added: the golden model is unchanged", long);
     // A good part passes.
     for _ in 0..4 {
         tmux.send(&["F3"]);

@@ -607,6 +607,7 @@ fn run_part(ctx: &CellCtx<'_>, p: &PartPlan) -> Result<(PartRecord, PartPixels),
                 path.as_os_str(),
                 "--out".as_ref(),
                 cmp_dir.as_os_str(),
+                "--no-history".as_ref(),
             ],
         )?;
         match r.code {

@@ -1852,6 +1852,15 @@ pub(crate) fn run(
     let json = serde_json::to_vec_pretty(&info)
         .map_err(|e| GoldenError::Options(format!("golden.json cannot be serialized: {e}")))?;
     write_synced(&tmp.path.join(INFO_FILE), &json)?;
+    // The audit log: the old one carried over, this call's rows appended.
+    super::audit::write_log(
+        target,
+        &tmp.path,
+        &opts.audit,
+        prior.is_some(),
+        &new_parts,
+        &now,
+    )?;
     sync_dir(&tmp.path)?;
     if cancelled() {
         return Err(GoldenError::Cancelled);

@@ -26,6 +26,7 @@
 //! - **Atomic.** A model folder is either the old one or the complete new
 //!   one, never a mixture (`docs/golden-format.md`).
 
+pub mod audit;
 mod builder;
 pub mod calibration;
 mod model;
@@ -34,6 +35,7 @@ pub mod noise_fit;
 mod welford;
 
 pub use builder::{registration_image, registration_image_of};
+pub use audit::{AUDIT_FILE, AuditAction, AuditNote, AuditRow};
 pub use calibration::ThresholdCalibration;
 pub use model::{
     COHERENT_FILE, COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart,
@@ -99,6 +101,9 @@ pub struct GoldenOptions {
     /// parts (an extension normalizes to the model's mean, a new build to the
     /// reference part), and it is not yet measured on the benchmarks.
     pub normalize_gain: bool,
+    /// What the audit log records of this call (`audit.csv`: verdicts at
+    /// the time, reason, who; [`audit`]).
+    pub audit: AuditNote,
 }
 
 impl GoldenOptions {
@@ -135,6 +140,7 @@ impl GoldenOptions {
             settings: None,
             calibrate: true,
             normalize_gain: false,
+            audit: AuditNote::default(),
         }
     }
 }

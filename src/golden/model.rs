@@ -252,6 +252,8 @@ fn legacy_registration_image() -> RegistrationImage {
 /// ABTFs on demand), shareable across threads.
 pub struct GoldenModel {
     dir: PathBuf,
+    /// [`GoldenModel::version`], computed on open.
+    version: String,
     info: GoldenInfo,
     mean: AbtfReader,
     mean_lo: AbtfReader,
@@ -699,8 +701,13 @@ impl GoldenModel {
         } else {
             None
         };
+        // The audit log is checked on open (a damaged log is an error, not
+        // an empty history); the version names this content.
+        super::audit::read_audit(dir)?;
+        let version = super::audit::version_of(dir)?;
         Ok(Self {
             dir: dir.to_path_buf(),
+            version,
             info,
             mean,
             mean_lo,
@@ -761,6 +768,16 @@ impl GoldenModel {
     }
 
     /// The folder of the model.
+    /// The model's version: a hash of its content (`golden::audit`).
+    pub fn version(&self) -> &str {
+        &self.version
+    }
+
+    /// The model's audit log (`audit.csv`; empty for a model without one).
+    pub fn audit(&self) -> Result<Vec<super::AuditRow>, GoldenError> {
+        super::audit::read_audit(&self.dir)
+    }
+
     pub fn dir(&self) -> &Path {
         &self.dir
     }

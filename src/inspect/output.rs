@@ -625,6 +625,8 @@ fn summary_json(
         },
         "golden": {
             "path": ctx.golden_dir.display().to_string(),
+            "version": golden.version(),
+            "audit_entries": golden.audit().map(|a| a.len()).unwrap_or(0),
             "profile": info.profile,
             "part_count": info.part_count,
             "part_ids": info.parts.iter().map(|p| p.part_id.clone()).collect::<Vec<_>>(),

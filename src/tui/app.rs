@@ -126,6 +126,10 @@ pub struct DefectRow {
     pub phi_deg: f64,
     /// Mean |z| per (θ index, φ index) of [`Outcome::thetas`] × [`Outcome::phis`].
     pub response: Vec<Vec<f32>>,
+    /// Bounding box (x, y, width, height), golden ABTF pixels.
+    pub bbox: (u32, u32, u32, u32),
+    /// Centroid, golden ABTF pixels.
+    pub centroid: (f64, f64),
 }
 
 /// A finished inspection.
@@ -145,6 +149,17 @@ pub struct Outcome {
     /// Compare's notes (things that did not stop it, e.g. a sample turned
     /// beyond the golden parts' range).
     pub warnings: Vec<String>,
+    /// The golden model's version the verdict was made against
+    /// (`summary.json` → `golden.version`; empty when unknown).
+    pub golden_version: String,
+    /// Pixel pitch, for positions in mm (0 when unknown).
+    pub mm_per_px: f64,
+    /// The part's size in golden ABTF pixels (0 when unknown).
+    pub size_px: (u32, u32),
+    /// The score threshold a defect's peak is judged by (0 when unknown).
+    pub threshold: f64,
+    /// Reopened from the history (Enter on a row), not inspected now.
+    pub reopened: bool,
 }
 
 /// What a running inspection is doing.
@@ -209,9 +224,26 @@ pub struct ResultState {
     pub report: Option<ReportState>,
     /// Part added to the golden model (F7) already.
     pub added_to_golden: bool,
+    /// F7 on a part that did not pass against the current model: the
+    /// typed confirmation (a reason) it needs first.
+    pub confirm: Option<ConfirmAdd>,
     /// Views show the whole part instead of the selected defect (Tab).
     pub whole_part: bool,
 }
+
+/// The confirmation F7 asks for before a part that did not pass against the
+/// current golden model (failed, invalid, or judged against an earlier
+/// version) is added: the engineer types why, Enter adds, Esc cancels.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ConfirmAdd {
+    /// What the part's verdict was, in words (shown, and logged).
+    pub verdict: String,
+    /// The reason typed so far.
+    pub reason: String,
+}
+
+/// Shortest reason F7's confirmation accepts (characters, trimmed).
+pub const MIN_REASON: usize = 4;
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum Phase {
@@ -241,6 +273,14 @@ pub struct GoldenSummary {
     pub updated_utc: String,
     pub created_utc: String,
     pub part_ids: Vec<String>,
+    /// The model's version (content hash, `golden::audit`).
+    pub version: String,
+    /// Per part of `part_ids`, the verdict the audit log recorded when it
+    /// was added (`pass`, `fail`, `unknown`, `-` for a build, empty when
+    /// the log does not say).
+    pub part_verdicts: Vec<String>,
+    /// The audit log's last rows, newest last: (time, action, part, verdict, reason).
+    pub audit_tail: Vec<[String; 5]>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -263,6 +303,9 @@ pub struct GoldenState {
 pub struct HistoryView {
     pub filter: String,
     pub rows: Vec<HistoryRecord>,
+    /// Each golden model folder's version now (rows judged against another
+    /// version are marked).
+    pub current_versions: std::collections::HashMap<String, String>,
     pub selected: usize,
     pub error: Option<String>,
     pub loading: bool,
@@ -365,8 +408,12 @@ pub struct App {
     pub golden: GoldenState,
     pub history: HistoryView,
     pub status: Option<(Level, String)>,
-    /// Parts that passed in this run (candidates to extend the golden model).
-    pub passed_scans: Vec<PathBuf>,
+    /// Parts that passed in this run (candidates to extend the golden
+    /// model), each with the golden version it passed against: only those
+    /// that passed against the current version are added without asking.
+    pub passed_scans: Vec<(PathBuf, String)>,
+    /// F2's list of profiles, open: the highlighted entry.
+    pub profile_pick: Option<usize>,
     /// Terminal size, cols × rows.
     pub size: (u16, u16),
     /// Image pixels per view pixel of [`view_px`]: 1 for half blocks; a
@@ -414,6 +461,10 @@ pub enum JobMsg {
     GoldenFailed(String),
     GoldenInfo(Result<GoldenSummary, String>),
     HistoryRows(Result<Vec<HistoryRecord>, String>),
+    /// Each golden folder's version now (for marking history rows).
+    HistoryVersions(std::collections::HashMap<String, String>),
+    /// A result reopened from the history (Enter on a row).
+    Reopened(Box<Outcome>),
 }
 
 /// A scan + compare to start.
@@ -464,6 +515,16 @@ pub enum Command {
         profile: String,
         golden_dir: PathBuf,
         scans: Vec<PathBuf>,
+        /// Per scan, its verdict against the model (for the audit log).
+        verdicts: Vec<String>,
+        /// Why (the typed confirmation's reason; empty for passed parts).
+        reason: String,
+    },
+    /// Reopen a recorded result (its compare folder) on the station screen.
+    OpenResult {
+        compare_dir: PathBuf,
+        part_id: String,
+        history_id: i64,
     },
     /// Capture the good part now on the hardware rig into
     /// [`StationPaths::golden_inbox`] (the next free `GOOD-NNN`), so that a
@@ -508,6 +569,7 @@ impl App {
             history: HistoryView::default(),
             status: None,
             passed_scans: Vec::new(),
+            profile_pick: None,
             size: (80, 24),
             view_scale: 1,
             quit: false,
@@ -622,6 +684,13 @@ fn on_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
     if ctrl && matches!(k.code, KeyCode::Char('c') | KeyCode::Char('q')) {
         app.quit = true;
         return vec![Command::Quit];
+    }
+    // A dialog takes every key until it is closed.
+    if let Some(cmds) = confirm_key(app, k) {
+        return cmds;
+    }
+    if app.profile_pick.is_some() {
+        return pick_key(app, k);
     }
     match k.code {
         KeyCode::F(4) => {
@@ -755,10 +824,8 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                 app.set_status(Level::Warn, "cannot change the profile while a job runs");
                 return vec![];
             }
-            app.profile = (app.profile + 1) % app.profiles.len().max(1);
-            app.golden = GoldenState::default();
-            app.passed_scans.clear();
-            vec![Command::LoadGolden(app.golden_dir())]
+            app.profile_pick = Some(app.profile);
+            vec![]
         }
         KeyCode::F(8) => {
             if app.busy() {
@@ -823,25 +890,50 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
             if app.golden.job.is_some() {
                 return vec![];
             }
+            let current = app.golden.summary.as_ref().map(|g| g.version.clone());
             let Phase::Result(r) = &mut app.phase else {
+                app.set_status(Level::Warn, "F7 adds an inspected part: inspect one first");
                 return vec![];
             };
             if r.added_to_golden {
                 app.set_status(Level::Warn, "this part is in the golden model already");
                 return vec![];
             }
-            r.added_to_golden = true;
-            let scans = vec![r.outcome.scan_path.clone()];
-            app.golden.job = Some(GoldenJob {
-                label: format!("adding {} to the golden model", r.outcome.part_id),
-                done: 0,
-                total: 0,
+            let judged = r.outcome.golden_version.clone();
+            let same = current
+                .as_deref()
+                .is_some_and(|v| !v.is_empty() && v == judged);
+            if r.outcome.pass && same {
+                return add_result_to_golden(app, "pass".into(), String::new());
+            }
+            // Anything else would teach the model what it has not passed.
+            let short = crate::golden::audit::short_version;
+            let (verdict, why) = if !r.outcome.pass {
+                (
+                    "fail".to_string(),
+                    format!(
+                        "{} FAILED ({} defects): adding it teaches the golden model its defects, and such parts pass from then on",
+                        r.outcome.part_id,
+                        r.outcome.defects.len()
+                    ),
+                )
+            } else {
+                (
+                    format!("pass against {}", short(&judged)),
+                    format!(
+                        "{} passed against golden version {}, the model is now {}",
+                        r.outcome.part_id,
+                        if judged.is_empty() { "unknown" } else { short(&judged) },
+                        current.as_deref().map(short).unwrap_or("unknown")
+                    ),
+                )
+            };
+            r.confirm = Some(ConfirmAdd {
+                verdict,
+                reason: String::new(),
             });
-            vec![Command::ExtendGolden {
-                profile: app.profile_spec(),
-                golden_dir: app.golden_dir(),
-                scans,
-            }]
+            app.set_status(Level::Warn, why);
+            vec![]
         }
         KeyCode::Up | KeyCode::Down => {
             let Phase::Result(r) = &mut app.phase else {
@@ -959,14 +1051,31 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 );
                 return vec![];
             }
-            if app.passed_scans.is_empty() {
-                app.set_status(
-                    Level::Warn,
-                    "no passed parts in this run to add (inspect good parts first)",
-                );
+            let current = app
+                .golden
+                .summary
+                .as_ref()
+                .map(|g| g.version.clone())
+                .unwrap_or_default();
+            let (scans, stale): (Vec<_>, Vec<_>) = app
+                .passed_scans
+                .iter()
+                .cloned()
+                .partition(|(_, v)| !v.is_empty() && *v == current);
+            if scans.is_empty() {
+                let msg = if stale.is_empty() {
+                    "no passed parts in this run to add (inspect good parts first)".to_string()
+                } else {
+                    format!(
+                        "the {} parts that passed were judged against an earlier version of the model: inspect them again to add them",
+                        stale.len()
+                    )
+                };
+                app.set_status(Level::Warn, msg);
                 return vec![];
             }
-            let scans = std::mem::take(&mut app.passed_scans);
+            app.passed_scans = stale;
+            let scans: Vec<PathBuf> = scans.into_iter().map(|(p, _)| p).collect();
             app.golden.job = Some(GoldenJob {
                 label: format!("adding {} passed parts", scans.len()),
                 done: 0,
@@ -975,7 +1084,9 @@ fn golden_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
             vec![Command::ExtendGolden {
                 profile: app.profile_spec(),
                 golden_dir: app.golden_dir(),
+                verdicts: vec!["pass".to_string(); scans.len()],
                 scans,
+                reason: String::new(),
             }]
         }
         _ => vec![],
@@ -1004,9 +1115,133 @@ fn history_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
                 h.selected += 1;
             }
         }
+        KeyCode::PageUp => h.selected = h.selected.saturating_sub(10),
+        KeyCode::PageDown => {
+            let n = h.visible().len();
+            h.selected = (h.selected + 10).min(n.saturating_sub(1));
+        }
+        KeyCode::Enter => {
+            let Some(r) = h.visible().get(h.selected).map(|r| (*r).clone()) else {
+                return vec![];
+            };
+            if matches!(app.phase, Phase::Scanning(_)) {
+                app.set_status(
+                    Level::Warn,
+                    "a part is being inspected: reopen a result when it is done",
+                );
+                return vec![];
+            }
+            if r.compare_dir.is_empty() {
+                app.set_status(Level::Warn, "this row records no results folder");
+                return vec![];
+            }
+            app.set_status(Level::Info, format!("reopening {} …", r.part_id));
+            return vec![Command::OpenResult {
+                compare_dir: PathBuf::from(&r.compare_dir),
+                part_id: r.part_id.clone(),
+                history_id: r.id,
+            }];
+        }
         KeyCode::Char(c) if !c.is_control() => {
             h.filter.push(c);
             h.selected = 0;
+        }
+        _ => {}
+    }
+    vec![]
+}
+
+/// Keys while F7's confirmation is open (`None`: it is not).
+fn confirm_key(app: &mut App, k: KeyEvent) -> Option<Vec<Command>> {
+    if app.screen != Screen::Station {
+        return None;
+    }
+    let Phase::Result(r) = &mut app.phase else {
+        return None;
+    };
+    let c = r.confirm.as_mut()?;
+    match k.code {
+        KeyCode::Esc => {
+            r.confirm = None;
+            app.set_status(Level::Info, "not added: the golden model is unchanged");
+        }
+        KeyCode::Backspace => {
+            c.reason.pop();
+        }
+        KeyCode::Enter => {
+            let reason = c.reason.trim().to_string();
+            if reason.chars().count() < MIN_REASON {
+                app.set_status(
+                    Level::Warn,
+                    format!(
+                        "type why this part should join the golden model (at least {MIN_REASON} characters), then Enter; Esc cancels"
+                    ),
+                );
+                return Some(vec![]);
+            }
+            let verdict = c.verdict.clone();
+            r.confirm = None;
+            return Some(add_result_to_golden(app, verdict, reason));
+        }
+        KeyCode::Char(ch) if !ch.is_control() && c.reason.chars().count() < 200 => {
+            c.reason.push(ch);
+        }
+        _ => {}
+    }
+    Some(vec![])
+}
+
+/// Add the result's part to the golden model, logging `verdict` and `reason`.
+fn add_result_to_golden(app: &mut App, verdict: String, reason: String) -> Vec<Command> {
+    let profile = app.profile_spec();
+    let golden_dir = app.golden_dir();
+    let Phase::Result(r) = &mut app.phase else {
+        return vec![];
+    };
+    r.added_to_golden = true;
+    let scan = r.outcome.scan_path.clone();
+    let label = format!("adding {} to the golden model", r.outcome.part_id);
+    app.passed_scans.retain(|(p, _)| *p != scan);
+    app.golden.job = Some(GoldenJob {
+        label,
+        done: 0,
+        total: 0,
+    });
+    vec![Command::ExtendGolden {
+        profile,
+        golden_dir,
+        scans: vec![scan],
+        verdicts: vec![verdict],
+        reason,
+    }]
+}
+
+/// Keys while F2's list of profiles is open.
+fn pick_key(app: &mut App, k: KeyEvent) -> Vec<Command> {
+    let n = app.profiles.len().max(1);
+    let Some(sel) = app.profile_pick else {
+        return vec![];
+    };
+    match k.code {
+        KeyCode::Esc | KeyCode::F(2) => app.profile_pick = None,
+        KeyCode::Up => app.profile_pick = Some((sel + n - 1) % n),
+        KeyCode::Down => app.profile_pick = Some((sel + 1) % n),
+        KeyCode::Enter => {
+            app.profile_pick = None;
+            if sel != app.profile {
+                app.profile = sel.min(n - 1);
+                app.golden = GoldenState::default();
+                app.passed_scans.clear();
+                app.set_status(
+                    Level::Info,
+                    format!(
+                        "profile {}: golden model {}",
+                        app.profile_name(),
+                        app.golden_dir().display()
+                    ),
+                );
+                return vec![Command::LoadGolden(app.golden_dir())];
+            }
         }
         _ => {}
     }
@@ -1048,7 +1283,8 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
             app.run.count += 1;
             if outcome.pass {
                 app.run.passed += 1;
-                app.passed_scans.push(outcome.scan_path.clone());
+                app.passed_scans
+                    .push((outcome.scan_path.clone(), outcome.golden_version.clone()));
             } else {
                 app.run.failed += 1;
             }
@@ -1074,6 +1310,7 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
                 view_error: None,
                 report: Some(ReportState::Writing),
                 added_to_golden: false,
+                confirm: None,
                 whole_part: false,
             }));
             let mut cmds: Vec<Command> = app.render_request().into_iter().collect();
@@ -1167,6 +1404,37 @@ fn on_job(app: &mut App, m: JobMsg) -> Vec<Command> {
             }
             vec![]
         }
+        JobMsg::HistoryVersions(v) => {
+            app.history.current_versions = v;
+            vec![]
+        }
+        JobMsg::Reopened(outcome) => {
+            if matches!(app.phase, Phase::Scanning(_)) {
+                return vec![];
+            }
+            let light = light_for(&outcome, 0);
+            app.set_status(
+                Level::Info,
+                format!(
+                    "reopened {} from the history (F6 writes its report again)",
+                    outcome.part_id
+                ),
+            );
+            app.screen = Screen::Station;
+            app.phase = Phase::Result(Box::new(ResultState {
+                outcome: *outcome,
+                selected: 0,
+                light,
+                views: None,
+                view_seq: 0,
+                view_error: None,
+                report: None,
+                added_to_golden: false,
+                confirm: None,
+                whole_part: false,
+            }));
+            app.render_request().into_iter().collect()
+        }
         JobMsg::HistoryRows(r) => {
             app.history.loading = false;
             match r {
@@ -1207,6 +1475,9 @@ pub(crate) mod tests {
                 "GOOD-REF-2".into(),
                 "GOOD-REF-3".into(),
             ],
+            version: "0123456789abcdef".into(),
+            part_verdicts: vec!["-".into(), "-".into(), "-".into()],
+            audit_tail: vec![],
         }
     }
 
@@ -1230,6 +1501,8 @@ pub(crate) mod tests {
                     theta_deg: 70.0,
                     phi_deg: 90.0,
                     response: resp(0),
+                    bbox: (20, 30, 40, 8),
+                    centroid: (40.0, 34.0),
                 },
                 DefectRow {
                     id: 2,
@@ -1239,6 +1512,8 @@ pub(crate) mod tests {
                     theta_deg: 30.0,
                     phi_deg: 180.0,
                     response: resp(3),
+                    bbox: (90, 80, 10, 10),
+                    centroid: (95.0, 85.0),
                 },
             ]
         };
@@ -1253,6 +1528,11 @@ pub(crate) mod tests {
             phis,
             seconds: 0.8,
             warnings: vec![],
+            golden_version: "0123456789abcdef".into(),
+            mm_per_px: 0.1,
+            size_px: (128, 128),
+            threshold: 6.0,
+            reopened: false,
         }
     }
 
@@ -1437,14 +1717,21 @@ pub(crate) mod tests {
         // the golden model is named by the profile's name.
         let mut app = App::new(StationPaths::new(PathBuf::from("r")));
         app.profiles = ps;
+        // F2 opens the list; ↓ moves, Enter takes it.
+        update(&mut app, key(KeyCode::F(2)));
         for _ in 0..3 {
-            update(&mut app, key(KeyCode::F(2)));
+            update(&mut app, key(KeyCode::Down));
         }
+        assert_eq!(app.profile_pick, Some(3));
+        update(&mut app, key(KeyCode::Enter));
+        assert_eq!(app.profile_pick, None);
         assert_eq!(app.profile_name(), "line-a");
         assert!(app.profile_spec().ends_with("line-a.toml"));
         assert_eq!(app.golden_dir(), PathBuf::from("r/station/golden-line-a"));
         update(&mut app, key(KeyCode::F(2)));
-        update(&mut app, key(KeyCode::F(2)));
+        update(&mut app, key(KeyCode::Down));
+        update(&mut app, key(KeyCode::Down));
+        update(&mut app, key(KeyCode::Enter));
         assert_eq!(app.profile_name(), "default", "wraps");
     }
 
@@ -1585,7 +1872,10 @@ pub(crate) mod tests {
     #[test]
     fn f_keys_cycle_profile_and_defect_and_switch_screens() {
         let mut app = ready_app();
-        let cmds = update(&mut app, key(KeyCode::F(2)));
+        assert!(update(&mut app, key(KeyCode::F(2))).is_empty(), "F2 opens the list");
+        assert_eq!(app.profile_pick, Some(0));
+        update(&mut app, key(KeyCode::Down));
+        let cmds = update(&mut app, key(KeyCode::Enter));
         assert_eq!(app.profile_name(), "quick");
         assert_eq!(
             cmds,
@@ -1656,11 +1946,77 @@ pub(crate) mod tests {
             &mut app,
             Event::Job(JobMsg::GoldenInfo(Ok(golden_summary()))),
         );
-        app.passed_scans.push(PathBuf::from("a.abtf"));
+        // Only parts that passed against the current version are added.
+        app.passed_scans
+            .push((PathBuf::from("a.abtf"), "0123456789abcdef".into()));
+        app.passed_scans
+            .push((PathBuf::from("old.abtf"), "ffffffffffffffff".into()));
         let cmds = update(&mut app, key(KeyCode::Char('e')));
         assert!(
-            matches!(&cmds[..], [Command::ExtendGolden { scans, .. }] if scans.len() == 1),
+            matches!(&cmds[..], [Command::ExtendGolden { scans, verdicts, .. }]
+                if scans == &[PathBuf::from("a.abtf")] && verdicts == &["pass"]),
             "{cmds:?}"
+        );
+        assert_eq!(app.passed_scans.len(), 1, "the stale one stays out");
+    }
+
+    #[test]
+    fn f7_on_a_fail_needs_a_typed_reason() {
+        let mut app = ready_app();
+        update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(false)))),
+        );
+        let cmds = update(&mut app, key(KeyCode::F(7)));
+        assert!(cmds.is_empty(), "nothing added without confirmation: {cmds:?}");
+        let Phase::Result(r) = &app.phase else {
+            panic!("result screen")
+        };
+        assert!(r.confirm.is_some(), "the confirmation is open");
+        assert!(app.status.as_ref().unwrap().1.contains("FAILED"));
+        // Enter without a reason adds nothing; F-keys are the dialog's too.
+        assert!(update(&mut app, key(KeyCode::Enter)).is_empty());
+        assert!(update(&mut app, key(KeyCode::F(4))).is_empty());
+        assert_eq!(app.screen, Screen::Station);
+        // Esc cancels.
+        update(&mut app, key(KeyCode::Esc));
+        let Phase::Result(r) = &app.phase else {
+            panic!("result screen")
+        };
+        assert!(r.confirm.is_none() && !r.added_to_golden);
+        // A typed reason and Enter add it, with the verdict and reason.
+        update(&mut app, key(KeyCode::F(7)));
+        typed(&mut app, "supplier accepts this dent");
+        let cmds = update(&mut app, key(KeyCode::Enter));
+        assert!(
+            matches!(&cmds[..], [Command::ExtendGolden { verdicts, reason, .. }]
+                if verdicts == &["fail"] && reason == "supplier accepts this dent"),
+            "{cmds:?}"
+        );
+    }
+
+    #[test]
+    fn f7_on_a_pass_against_the_current_version_adds_at_once() {
+        let mut app = ready_app();
+        update(
+            &mut app,
+            Event::Job(JobMsg::InspectionDone(Box::new(outcome(true)))),
+        );
+        let cmds = update(&mut app, key(KeyCode::F(7)));
+        assert!(
+            matches!(&cmds[..], [Command::ExtendGolden { verdicts, .. }] if verdicts == &["pass"]),
+            "{cmds:?}"
+        );
+        // A pass against an earlier version asks first.
+        let mut app = ready_app();
+        let mut o = outcome(true);
+        o.golden_version = "ffffffffffffffff".into();
+        update(&mut app, Event::Job(JobMsg::InspectionDone(Box::new(o))));
+        assert!(update(&mut app, key(KeyCode::F(7))).is_empty());
+        assert!(
+            app.status.as_ref().unwrap().1.contains("ffffffff"),
+            "{:?}",
+            app.status
         );
     }
 
@@ -1677,7 +2033,8 @@ pub(crate) mod tests {
             verdict: verdict.into(),
             defect_count: 0,
             report_path: String::new(),
-            compare_dir: String::new(),
+            compare_dir: format!("c/{id}"),
+            golden_version: String::new(),
         };
         update(
             &mut app,
@@ -1695,9 +2052,25 @@ pub(crate) mod tests {
         typed(&mut app, "fail");
         assert_eq!(app.history.visible().len(), 1);
         assert_eq!(app.history.selected, 0);
+        // Enter reopens the selected row's result.
+        let cmds = update(&mut app, key(KeyCode::Enter));
+        assert_eq!(
+            cmds,
+            vec![Command::OpenResult {
+                compare_dir: PathBuf::from("c/2"),
+                part_id: "B".into(),
+                history_id: 2,
+            }]
+        );
         update(&mut app, key(KeyCode::Esc));
         assert!(app.history.filter.is_empty(), "first Esc clears the filter");
         assert_eq!(app.screen, Screen::History);
+        let mut o = outcome(false);
+        o.reopened = true;
+        update(&mut app, Event::Job(JobMsg::Reopened(Box::new(o))));
+        assert_eq!(app.screen, Screen::Station);
+        assert!(matches!(app.phase, Phase::Result(_)));
+        assert_eq!(app.run.count, 0, "a reopened result is not a new inspection");
     }
 
     #[test]

@@ -133,10 +133,18 @@ impl Jobs {
                 profile,
                 golden_dir,
                 scans,
+                verdicts,
+                reason,
             } => {
                 let cancel = self.fresh_cancel();
                 self.spawn("tui-golden", JobMsg::GoldenFailed, move || {
-                    let msg = match extend(&profile, &golden_dir, &scans, &cancel, &tx) {
+                    let note = crate::golden::AuditNote {
+                        verdicts: scans.iter().cloned().zip(verdicts).collect(),
+                        reason,
+                        by: "station".into(),
+                        removed: vec![],
+                    };
+                    let msg = match extend(&profile, &golden_dir, &scans, note, &cancel, &tx) {
                         Ok(m) => JobMsg::GoldenDone(m),
                         Err(e) => JobMsg::GoldenFailed(e),
                     };
@@ -172,9 +180,42 @@ impl Jobs {
                             })
                         })
                         .map_err(|e| e.to_string());
+                    if let Ok(rows) = &r {
+                        let mut versions = std::collections::HashMap::new();
+                        for row in rows {
+                            if !versions.contains_key(&row.golden)
+                                && let Ok(v) =
+                                    crate::golden::audit::version_of(Path::new(&row.golden))
+                            {
+                                versions.insert(row.golden.clone(), v);
+                            }
+                        }
+                        let _ = tx.send(JobMsg::HistoryVersions(versions));
+                    }
                     let _ = tx.send(JobMsg::HistoryRows(r));
                 },
             ),
+            Command::OpenResult {
+                compare_dir,
+                part_id,
+                history_id,
+            } => self.spawn("tui-open", JobMsg::InspectionFailed, move || {
+                let msg = match outcome_from_dir(&compare_dir) {
+                    Ok(mut o) => {
+                        o.reopened = true;
+                        o.history_id = Some(history_id);
+                        if o.part_id.is_empty() {
+                            o.part_id = part_id;
+                        }
+                        JobMsg::Reopened(Box::new(o))
+                    }
+                    Err(e) => JobMsg::Note(
+                        Level::Error,
+                        format!("cannot reopen {part_id}: {e}"),
+                    ),
+                };
+                let _ = tx.send(msg);
+            }),
         }
     }
 
@@ -622,39 +663,10 @@ fn inspect(
             return JobMsg::InspectionFailed(format!("compare of {}: {e}", req.part_id));
         }
     };
-    let pass = result.verdict == Verdict::Pass;
-    // The lighting grid, from the situations compare scored.
-    let mut thetas: Vec<f64> = result.situations.iter().map(|s| s.theta_deg).collect();
-    let mut phis: Vec<f64> = result.situations.iter().map(|s| s.phi_deg).collect();
-    for v in [&mut thetas, &mut phis] {
-        v.sort_by(f64::total_cmp);
-        v.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
-    }
-    let defects = result
-        .defects
-        .iter()
-        .map(|d| {
-            let mut grid = vec![vec![0f32; phis.len()]; thetas.len()];
-            for s in &d.response {
-                let (it, ip) = (
-                    super::app::nearest(&thetas, s.theta_deg),
-                    super::app::nearest(&phis, s.phi_deg),
-                );
-                if let Some(c) = grid.get_mut(it).and_then(|r| r.get_mut(ip)) {
-                    *c = s.mean_abs_z;
-                }
-            }
-            super::app::DefectRow {
-                id: d.id,
-                class: d.class.name().to_string(),
-                area_mm2: d.area_mm2,
-                peak_score: d.peak_score,
-                theta_deg: d.theta_deg,
-                phi_deg: d.phi_deg,
-                response: grid,
-            }
-        })
-        .collect::<Vec<_>>();
+    let mut outcome = match outcome_from_dir(&compare_dir) {
+        Ok(o) => o,
+        Err(e) => return JobMsg::InspectionFailed(format!("results of {}: {e}", req.part_id)),
+    };
     let record = HistoryRecord {
         id: 0,
         part_id: req.part_id.clone(),
@@ -662,9 +674,10 @@ fn inspect(
         profile: profile.name.clone(),
         golden: req.golden_dir.display().to_string(),
         verdict: result.verdict.name().to_string(),
-        defect_count: defects.len() as u32,
+        defect_count: outcome.defects.len() as u32,
         report_path: String::new(),
         compare_dir: compare_dir.display().to_string(),
+        golden_version: outcome.golden_version.clone(),
     };
     // Never lost silently: what the database does not take now goes to its
     // journal, replayed the next time it is opened.
@@ -688,18 +701,99 @@ fn inspect(
             None
         }
     };
-    JobMsg::InspectionDone(Box::new(Outcome {
-        part_id: req.part_id.clone(),
-        pass,
+    outcome.part_id = req.part_id.clone();
+    outcome.pass = result.verdict == Verdict::Pass;
+    outcome.scan_path = scan_path;
+    outcome.history_id = history_id;
+    outcome.seconds = t0.elapsed().as_secs_f64();
+    outcome.warnings = result.warnings.clone();
+    JobMsg::InspectionDone(Box::new(outcome))
+}
+
+/// A result as the station shows it, read from its compare folder (what
+/// compare wrote: `summary.json`, `defects.csv`, `situations.csv`,
+/// `defects/<id>.csv`), for a fresh inspection and for one reopened from
+/// the history alike.
+pub fn outcome_from_dir(dir: &Path) -> Result<Outcome, String> {
+    let read = |name: &str| {
+        let p = dir.join(name);
+        std::fs::read(&p).map_err(|e| format!("{}: {e}", p.display()))
+    };
+    let summary: serde_json::Value = serde_json::from_slice(&read("summary.json")?)
+        .map_err(|e| format!("{}: {e}", dir.join("summary.json").display()))?;
+    let text = |v: &serde_json::Value| v.as_str().unwrap_or_default().to_string();
+    let csv_rows = |name: &str| -> Result<Vec<csv::StringRecord>, String> {
+        let p = dir.join(name);
+        let bytes = read(name)?;
+        csv::Reader::from_reader(bytes.as_slice())
+            .records()
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| format!("{}: {e}", p.display()))
+    };
+    let f = |r: &csv::StringRecord, k: usize| -> f64 {
+        r.get(k).and_then(|v| v.parse().ok()).unwrap_or(0.0)
+    };
+    let situations = csv_rows("situations.csv")?;
+    let mut thetas: Vec<f64> = situations.iter().map(|r| f(r, 0)).collect();
+    let mut phis: Vec<f64> = situations.iter().map(|r| f(r, 1)).collect();
+    for v in [&mut thetas, &mut phis] {
+        v.sort_by(f64::total_cmp);
+        v.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
+    }
+    let mut defects = Vec::new();
+    for r in csv_rows("defects.csv")? {
+        let id = f(&r, 0) as u32;
+        let mut grid = vec![vec![0f32; phis.len()]; thetas.len()];
+        // A missing response leaves the grid dark (older folders).
+        for s in csv_rows(&format!("defects/{id}.csv")).unwrap_or_default() {
+            let (it, ip) = (
+                super::app::nearest(&thetas, f(&s, 0)),
+                super::app::nearest(&phis, f(&s, 1)),
+            );
+            if let Some(c) = grid.get_mut(it).and_then(|row| row.get_mut(ip)) {
+                *c = f(&s, 3) as f32;
+            }
+        }
+        defects.push(super::app::DefectRow {
+            id,
+            class: r.get(13).unwrap_or("unknown").to_string(),
+            area_mm2: f(&r, 6),
+            peak_score: f(&r, 9) as f32,
+            theta_deg: f(&r, 11),
+            phi_deg: f(&r, 12),
+            response: grid,
+            bbox: (f(&r, 1) as u32, f(&r, 2) as u32, f(&r, 3) as u32, f(&r, 4) as u32),
+            centroid: (f(&r, 7), f(&r, 8)),
+        });
+    }
+    let threshold = summary["thresholds"]["high"]
+        .as_f64()
+        .or_else(|| summary["thresholds"]["threshold_high"].as_f64())
+        .unwrap_or(0.0);
+    Ok(Outcome {
+        part_id: text(&summary["sample"]["part_id"]),
+        pass: summary["verdict"].as_str() == Some("pass")
+            && summary["verdict_status"].as_str() != Some("invalid"),
         defects,
-        compare_dir,
-        scan_path,
-        history_id,
+        compare_dir: dir.to_path_buf(),
+        scan_path: PathBuf::from(text(&summary["sample"]["path"])),
+        history_id: None,
         thetas,
         phis,
-        seconds: t0.elapsed().as_secs_f64(),
-        warnings: result.warnings.clone(),
-    }))
+        seconds: 0.0,
+        warnings: summary["warnings"]
+            .as_array()
+            .map(|a| a.iter().map(text).collect())
+            .unwrap_or_default(),
+        golden_version: text(&summary["golden"]["version"]),
+        mm_per_px: summary["golden"]["mm_per_px"].as_f64().unwrap_or(0.0),
+        size_px: (
+            summary["golden"]["width"].as_u64().unwrap_or(0) as u32,
+            summary["golden"]["height"].as_u64().unwrap_or(0) as u32,
+        ),
+        threshold,
+        reopened: false,
+    })
 }
 
 fn export(paths: &StationPaths, compare_dir: &Path, history_id: Option<i64>) -> JobMsg {
@@ -961,6 +1055,11 @@ fn build_new_golden(
     }
     let mut opts = GoldenOptions::from_profile(&profile);
     opts.replace = true;
+    opts.audit = crate::golden::AuditNote {
+        reason: format!("built at the station from {} good parts", parts.len()),
+        by: "station".into(),
+        ..Default::default()
+    };
     opts.cancel = Some(cancel.clone());
     let progress = golden_progress(tx, "building");
     let r = build_golden_with_progress(&parts, golden_dir, &opts, &progress);
@@ -982,19 +1081,24 @@ fn extend(
     profile: &str,
     golden_dir: &Path,
     scans: &[PathBuf],
+    note: crate::golden::AuditNote,
     cancel: &Arc<AtomicBool>,
     tx: &Sender<JobMsg>,
 ) -> Result<String, String> {
     let profile = Profile::resolve(profile).map_err(|e| format!("profile {profile}: {e}"))?;
     let mut opts = GoldenOptions::from_profile(&profile);
     opts.cancel = Some(cancel.clone());
+    opts.audit = note;
     let progress = golden_progress(tx, "extending");
     extend_golden_with_progress(golden_dir, scans, &opts, &progress)
         .map(|r| {
+            let v = crate::golden::audit::version_of(&r.path).unwrap_or_default();
             format!(
-                "golden model extended: {} parts now ({} added)",
+                "golden model extended: {} parts now ({} added), version {}; logged in {}",
                 r.part_count,
-                r.added.len()
+                r.added.len(),
+                crate::golden::audit::short_version(&v),
+                r.path.join(crate::golden::AUDIT_FILE).display()
             )
         })
         .map_err(|e| format!("golden model not extended: {e}"))
@@ -1006,11 +1110,50 @@ pub fn golden_summary(dir: &Path) -> Result<GoldenSummary, String> {
         return Err(format!("no golden model yet at {}", dir.display()));
     }
     let m = GoldenModel::open(dir).map_err(|e| e.to_string())?;
+    let audit = m.audit().map_err(|e| e.to_string())?;
+    // The verdict each part had when it was added: its last build or
+    // extend row (a part id can come back after a removal).
+    let part_verdicts = m
+        .parts()
+        .iter()
+        .map(|p| {
+            audit
+                .iter()
+                .rev()
+                .find(|a| {
+                    a.part_id == p.part_id
+                        && matches!(
+                            a.action,
+                            crate::golden::AuditAction::Build | crate::golden::AuditAction::Extend
+                        )
+                })
+                .map(|a| a.verdict.clone())
+                .unwrap_or_default()
+        })
+        .collect();
+    let audit_tail = audit
+        .iter()
+        .rev()
+        .take(5)
+        .rev()
+        .map(|a| {
+            [
+                a.time_utc.clone(),
+                a.action.name().to_string(),
+                a.part_id.clone(),
+                a.verdict.clone(),
+                a.reason.clone(),
+            ]
+        })
+        .collect();
     Ok(GoldenSummary {
         parts: m.count(),
         updated_utc: m.updated_utc().to_string(),
         created_utc: m.created_utc().to_string(),
         part_ids: m.parts().iter().map(|p| p.part_id.clone()).collect(),
+        version: m.version().to_string(),
+        part_verdicts,
+        audit_tail,
     })
 }
 

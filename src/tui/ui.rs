@@ -49,7 +49,7 @@ pub fn draw_with(f: &mut Frame, app: &App, gfx: &mut Graphics) {
         Constraint::Length(1),
         Constraint::Min(0),
         Constraint::Length(status_rows),
-        Constraint::Length(1),
+        Constraint::Length(help_rows(app, area.width)),
     ])
     .areas(area);
     draw_title(f, app, title);
@@ -69,6 +69,92 @@ pub fn draw_with(f: &mut Frame, app: &App, gfx: &mut Graphics) {
     }
     draw_status(f, app, status);
     draw_help(f, app, help);
+    if let Some(sel) = app.profile_pick {
+        draw_profile_pick(f, app, sel, body);
+    }
+    if let (Screen::Station, Phase::Result(r)) = (app.screen, &app.phase)
+        && let Some(c) = &r.confirm
+    {
+        draw_confirm(f, &r.outcome, c, body);
+    }
+}
+
+/// A box of `w` × `h` cells centred in `area` (clipped to it), cleared.
+fn dialog_area(f: &mut Frame, area: Rect, w: u16, h: u16) -> Rect {
+    let w = w.min(area.width);
+    let h = h.min(area.height);
+    let r = Rect::new(
+        area.x + (area.width - w) / 2,
+        area.y + (area.height - h) / 2,
+        w,
+        h,
+    );
+    f.render_widget(ratatui::widgets::Clear, r);
+    r
+}
+
+/// F2's list of profiles: ↑↓ choose, Enter takes, Esc keeps the current one.
+fn draw_profile_pick(f: &mut Frame, app: &App, sel: usize, area: Rect) {
+    let n = app.profiles.len().max(1) as u16;
+    let r = dialog_area(f, area, 44, n + 3);
+    let mut lines = Vec::new();
+    for (i, p) in app.profiles.iter().enumerate() {
+        let mark = if i == app.profile { "●" } else { " " };
+        let text = format!(" {mark} {}", clip(&p.name, 38));
+        let style = if i == sel {
+            Style::new().add_modifier(Modifier::REVERSED)
+        } else {
+            Style::new()
+        };
+        lines.push(Line::from(Span::styled(text, style)));
+    }
+    lines.push(Line::from(Span::styled(
+        " ↑↓ choose · Enter take · Esc keep",
+        Style::new().fg(Color::DarkGray),
+    )));
+    f.render_widget(
+        Paragraph::new(lines).block(
+            ratatui::widgets::Block::bordered()
+                .title(" Profile (● = current) ")
+                .border_style(Style::new().fg(Color::Cyan)),
+        ),
+        r,
+    );
+}
+
+/// F7's confirmation: a part that did not pass against the current golden
+/// model joins it only with a typed reason (it is logged in audit.csv).
+fn draw_confirm(f: &mut Frame, o: &Outcome, c: &super::app::ConfirmAdd, area: Rect) {
+    let r = dialog_area(f, area, 64, 9);
+    let warn = Style::new().fg(Color::Yellow).add_modifier(Modifier::BOLD);
+    let lines = vec![
+        Line::from(Span::styled(
+            format!(" Add {} ({}) to the golden model?", clip(&o.part_id, 24), c.verdict),
+            warn,
+        )),
+        Line::raw(" It would become the standard: its defects pass from then on."),
+        Line::raw(" Type why (logged in the model's audit.csv):"),
+        Line::from(vec![
+            Span::raw(" > "),
+            Span::styled(c.reason.clone(), Style::new().add_modifier(Modifier::BOLD)),
+            Span::styled("█", Style::new().add_modifier(Modifier::SLOW_BLINK)),
+        ]),
+        Line::raw(""),
+        Line::from(vec![
+            Span::styled(" Enter ", key_style()),
+            Span::raw(" add   "),
+            Span::styled(" Esc ", key_style()),
+            Span::raw(" cancel (the model stays as it is)"),
+        ]),
+    ];
+    f.render_widget(
+        Paragraph::new(lines).wrap(Wrap { trim: false }).block(
+            ratatui::widgets::Block::bordered()
+                .title(" Confirm: add a part that did not pass ")
+                .border_style(Style::new().fg(Color::Yellow)),
+        ),
+        r,
+    );
 }
 
 fn draw_title(f: &mut Frame, app: &App, area: Rect) {
@@ -106,8 +192,9 @@ fn draw_settings(f: &mut Frame, app: &App, area: Rect) {
     };
     let golden = match (&app.golden.summary, &app.golden.missing) {
         (Some(g), _) => Span::raw(format!(
-            "{} parts, updated {}",
+            "{} parts, version {}, updated {}",
             g.parts,
+            crate::golden::audit::short_version(&g.version),
             short_time(&g.updated_utc)
         )),
         (None, Some(_)) => Span::styled(
@@ -325,14 +412,19 @@ fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
     ))];
     if o.defects.is_empty() {
         lines.push(Line::raw(" none found"));
+    } else {
+        lines.push(Line::from(Span::styled(
+            "  #  class    area mm²  peak z light",
+            Style::new().fg(Color::DarkGray),
+        )));
     }
     // Keep the selected defect in view.
-    let room = area.height.saturating_sub(4).max(1) as usize;
+    let room = area.height.saturating_sub(7).max(1) as usize;
     let first = r.selected.saturating_sub(room.saturating_sub(1));
     for (i, d) in o.defects.iter().enumerate().skip(first).take(room) {
         let sel = i == r.selected;
         let text = format!(
-            "{}#{} {:<8}{:>6.2}mm² {:>5.1} θ{:.0}φ{:.0}",
+            "{}{:>2} {:<8}{:>8.2} {:>6.1} θ{:.0}φ{:.0}",
             if sel { "▶" } else { " " },
             d.id,
             d.class,
@@ -347,6 +439,33 @@ fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
             Style::new()
         };
         lines.push(Line::from(Span::styled(text, style)));
+    }
+    if let Some(d) = o.defects.get(r.selected) {
+        let (cx, cy) = d.centroid;
+        let at = if o.mm_per_px > 0.0 {
+            format!(
+                " #{} at x {:.1} y {:.1} mm, {:.1}×{:.1} mm",
+                d.id,
+                cx * o.mm_per_px,
+                cy * o.mm_per_px,
+                d.bbox.2 as f64 * o.mm_per_px,
+                d.bbox.3 as f64 * o.mm_per_px
+            )
+        } else {
+            format!(" #{} at x {cx:.0} y {cy:.0} px", d.id)
+        };
+        lines.push(Line::from(Span::styled(at, Style::new().fg(Color::Cyan))));
+        if o.threshold > 0.0 {
+            lines.push(Line::from(Span::styled(
+                format!(
+                    " peak z {:.1} = {:.1}× the limit {:.1}",
+                    d.peak_score,
+                    d.peak_score as f64 / o.threshold,
+                    o.threshold
+                ),
+                Style::new().fg(Color::Cyan),
+            )));
+        }
     }
     let (t, p) = r.light;
     if let (Some(th), Some(ph)) = (o.thetas.get(t), o.phis.get(p)) {
@@ -468,7 +587,58 @@ fn draw_golden(f: &mut Frame, app: &App, area: Rect) {
                     short_time(&g.created_utc)
                 )),
             ]));
-            lines.push(Line::raw(format!(" Holds    {}", g.part_ids.join(", "))));
+            lines.push(Line::raw(format!(
+                " Version  {} (changes with every part added or removed)",
+                crate::golden::audit::short_version(&g.version)
+            )));
+            // A part that joined without passing is marked: it is the
+            // standard now, and the log says who added it and why.
+            let mut holds = vec![Span::raw(" Holds    ")];
+            for (i, id) in g.part_ids.iter().enumerate() {
+                if i > 0 {
+                    holds.push(Span::raw(", "));
+                }
+                let v = g.part_verdicts.get(i).map(String::as_str).unwrap_or("");
+                match v {
+                    "" | "-" | "pass" => holds.push(Span::raw(id.clone())),
+                    other => holds.push(Span::styled(
+                        format!("{id} [{}]", other.to_uppercase()),
+                        Style::new().fg(Color::Yellow).add_modifier(Modifier::BOLD),
+                    )),
+                }
+            }
+            lines.push(Line::from(holds));
+            if !g.audit_tail.is_empty() {
+                lines.push(Line::raw(""));
+                lines.push(Line::from(Span::styled(
+                    format!(
+                        " Audit log (last {}; all in {})",
+                        g.audit_tail.len(),
+                        crate::golden::AUDIT_FILE
+                    ),
+                    Style::new().add_modifier(Modifier::UNDERLINED),
+                )));
+                for [time, action, part, verdict, reason] in &g.audit_tail {
+                    let t = short_time(time).trim_end_matches(" UTC").to_string();
+                    let reason = if reason.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" \"{}\"", crate::textsafe::escape_control(reason))
+                    };
+                    let style = if matches!(verdict.as_str(), "fail" | "invalid" | "unknown") {
+                        Style::new().fg(Color::Yellow)
+                    } else {
+                        Style::new().fg(Color::DarkGray)
+                    };
+                    lines.push(Line::from(Span::styled(
+                        format!(
+                            " {t} {action:<7} {} {verdict}{reason}",
+                            clip(&crate::textsafe::escape_control(part), 16)
+                        ),
+                        style,
+                    )));
+                }
+            }
         }
         (None, Some(m)) => lines.push(Line::from(Span::styled(
             format!(" {m}"),
@@ -555,8 +725,8 @@ fn draw_history(f: &mut Frame, app: &App, area: Rect) {
     }
     lines.push(Line::from(Span::styled(
         format!(
-            " {:<17} {:<16} {:<8} {:<4} {:>3}  report",
-            "time (UTC)", "part", "profile", "res.", "def"
+            " {:<17} {:<16} {:<8} {:<4} {:>3} {:<9} report",
+            "time (UTC)", "part", "profile", "res.", "def", "golden"
         ),
         Style::new().add_modifier(Modifier::UNDERLINED),
     )));
@@ -589,13 +759,23 @@ fn draw_history(f: &mut Frame, app: &App, area: Rect) {
             ),
             Span::styled(
                 format!(
-                    " {:>3}  {}",
+                    " {:>3} {:<9} {}",
                     r.defect_count,
+                    history_version(app, r),
                     if r.report_path.is_empty() { "-" } else { "yes" }
                 ),
                 base,
             ),
         ]));
+    }
+    if visible
+        .iter()
+        .any(|r| history_version(app, r).ends_with('*'))
+    {
+        lines.push(Line::from(Span::styled(
+            " * judged against an earlier version of its golden model (it changed since)",
+            Style::new().fg(Color::Yellow),
+        )));
     }
     if let Some(r) = visible.get(h.selected) {
         lines.push(Line::raw(""));
@@ -610,6 +790,19 @@ fn draw_history(f: &mut Frame, app: &App, area: Rect) {
         )));
     }
     f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
+}
+
+/// A history row's golden version as shown: 8 hex digits, `*` when its
+/// model has another version now, `-` when the row records none.
+fn history_version(app: &App, r: &crate::history::HistoryRecord) -> String {
+    if r.golden_version.is_empty() {
+        return "-".into();
+    }
+    let short = crate::golden::audit::short_version(&r.golden_version).to_string();
+    match app.history.current_versions.get(&r.golden) {
+        Some(now) if *now != r.golden_version => format!("{short}*"),
+        _ => short,
+    }
 }
 
 fn clip(s: &str, n: usize) -> String {
@@ -644,16 +837,24 @@ pub fn help_keys(app: &App) -> Vec<(&'static str, &'static str)> {
     match app.screen {
         Screen::Station => match &app.phase {
             Phase::Scanning(_) => vec![("Esc", "cancel scan"), ("^C", "quit")],
+            Phase::Result(r) if r.confirm.is_some() => vec![
+                ("type", "reason"),
+                ("Enter", "add to golden"),
+                ("Esc", "cancel"),
+            ],
             Phase::Result(_) => vec![
                 ("id⏎", "next"),
                 ("↑↓", "defect"),
-                ("←→PgUp/Dn", "light"),
+                ("←→", "light"),
                 ("Tab", "zoom"),
                 ("F6", "report"),
                 ("F7", "+golden"),
-                ("^C", "quit"),
-                ("F5", "history"),
                 ("F4", "golden"),
+                ("F5", "history"),
+                ("F2", "profile"),
+                ("F3", "defect"),
+                ("F8", "rig"),
+                ("^C", "quit"),
             ],
             Phase::Idle => vec![
                 ("Enter", "scan"),
@@ -681,6 +882,7 @@ pub fn help_keys(app: &App) -> Vec<(&'static str, &'static str)> {
         Screen::History => vec![
             ("type", "filter"),
             ("↑↓", "select"),
+            ("Enter", "open"),
             ("Esc", "clear/back"),
             ("F4", "golden"),
             ("^C", "quit"),
@@ -688,19 +890,37 @@ pub fn help_keys(app: &App) -> Vec<(&'static str, &'static str)> {
     }
 }
 
+/// Rows the help bar needs at `width` columns: one, or two where the keys
+/// of the screen do not fit in one (no key is ever dropped silently).
+pub fn help_rows(app: &App, width: u16) -> u16 {
+    let total: usize = help_keys(app)
+        .iter()
+        .map(|(k, l)| k.chars().count() + l.chars().count() + 2)
+        .sum();
+    if total > width as usize { 2 } else { 1 }
+}
+
 fn draw_help(f: &mut Frame, app: &App, area: Rect) {
-    let mut spans = Vec::new();
+    let mut lines = vec![Vec::new()];
     let mut used = 0usize;
     for (k, label) in help_keys(app) {
         let w = k.chars().count() + label.chars().count() + 2;
         if used + w > area.width as usize {
-            break;
+            if lines.len() as u16 >= area.height {
+                break;
+            }
+            lines.push(Vec::new());
+            used = 0;
         }
-        spans.push(Span::styled(k, key_style()));
-        spans.push(Span::raw(format!(" {label} ")));
+        let row = lines.last_mut().expect("one row at least");
+        row.push(Span::styled(k, key_style()));
+        row.push(Span::raw(format!(" {label} ")));
         used += w;
     }
-    f.render_widget(Paragraph::new(Line::from(spans)), area);
+    f.render_widget(
+        Paragraph::new(lines.into_iter().map(Line::from).collect::<Vec<_>>()),
+        area,
+    );
 }
 
 /// An image drawn with half blocks, fitted into the area (aspect kept,
