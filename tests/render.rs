@@ -597,6 +597,21 @@ fn comparison_views_of_a_compare_folder() {
             .difference_view(r, &lights, &opts, None)
             .expect("difference");
         assert!(d.scale > 0.0 && d.legend_rows > 0 && d.image.height() == 96 + d.legend_rows);
+        // In z against the golden spread, at ±threshold_high: one scale for
+        // every view of the comparison, whatever the light.
+        assert_eq!(d.unit, "z");
+        let other = cmp
+            .difference_view(r, &abtf_inspect::render::LightSet::directional(30.0, 200.0), &opts, None)
+            .expect("difference");
+        assert_eq!(other.scale, d.scale, "one scale per comparison");
+        // Golden views are exposed at their light: neither near black nor
+        // white (mean sRGB grey within 60-190) at steep and grazing lights.
+        for (t, p) in [(10.0, 0.0), (60.0, 30.0), (80.0, 135.0)] {
+            let l = abtf_inspect::render::LightSet::directional(t, p);
+            let g = cmp.golden(r, &l, &opts).expect("golden");
+            let m = mean_grey(&g);
+            assert!((60.0..190.0).contains(&m), "golden at θ {t} φ {p}: mean grey {m:.1}");
+        }
         let o = cmp
             .overlay(r, &lights, &ViewOptions::default())
             .expect("overlay");
@@ -633,6 +648,15 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_abtf-inspect"))
 }
 
+/// Mean of the RGB channels over all pixels, in sRGB codes.
+fn mean_grey(img: &image::RgbaImage) -> f64 {
+    let n = img.pixels().len().max(1) as f64;
+    img.pixels()
+        .map(|p| (f64::from(p[0]) + f64::from(p[1]) + f64::from(p[2])) / 3.0)
+        .sum::<f64>()
+        / n
+}
+
 #[test]
 fn cli_renders_and_names_bad_arguments() {
     let fx = fixture();
@@ -646,10 +670,12 @@ fn cli_renders_and_names_bad_arguments() {
         .output()
         .expect("run");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(
-        image::open(&out).expect("png").to_rgba8().dimensions(),
-        (128, 128)
-    );
+    let v = image::open(&out).expect("png").to_rgba8();
+    assert_eq!(v.dimensions(), (128, 128));
+    // The README's first render is exposed at its light: mid-grey, not
+    // near black (22-35 of 255 before) nor white.
+    let m = mean_grey(&v);
+    assert!((60.0..190.0).contains(&m), "render --light 60,30: mean grey {m:.1}");
 
     let o = bin()
         .env("WGPU_BACKEND", "cpu")

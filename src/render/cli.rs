@@ -18,7 +18,9 @@
 
 use super::scene::{Camera, Light, LightSet, Mesh, MeshKind};
 use super::texture::RelightTexture;
-use super::views::{Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, write_gif};
+use super::views::{
+    Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, exposure_for_linear, write_gif,
+};
 use super::{Backend, FrameSpec, Output, Renderer};
 use anyhow::{Context, Result, anyhow, bail};
 use std::path::{Path, PathBuf};
@@ -163,11 +165,27 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     let (wm, hm) = tex.size_mm();
     let mesh = Mesh::for_kind(&mesh_kind, wm, hm)?;
     let (w, h) = size.unwrap_or((tex.width(), tex.height()));
+    let lights = lights.unwrap_or_else(|| LightSet::directional(45.0, 0.0));
     let exposure = match exposure {
         Some(e) => e,
-        None => auto_exposure(&mut tex)?,
+        // Automatic: the view itself under its lights, at most 128 px
+        // across, exposed by its percentiles (`exposure_for_linear`).
+        None => {
+            let k = (w.max(h) as f32 / 128.0).max(1.0);
+            let probe = FrameSpec {
+                width: ((w as f32 / k).round() as u32).max(1),
+                height: ((h as f32 / k).round() as u32).max(1),
+                camera,
+                exposure: 1.0,
+                output: Output::Linear,
+            };
+            let f = renderer.render(&mut tex, &mesh, &lights, &probe)?;
+            match f.linear().and_then(exposure_for_linear) {
+                Some(e) => e,
+                None => auto_exposure(&mut tex)?,
+            }
+        }
     };
-    let lights = lights.unwrap_or_else(|| LightSet::directional(45.0, 0.0));
     let spec = FrameSpec {
         width: w,
         height: h,

@@ -29,7 +29,9 @@
 //! write_gif(path: &Path, frames: &[RgbaImage], frame_ms: u32) -> Result<(), RenderError>
 //! hstack(images: &[RgbaImage], gap_px: u32) -> RgbaImage
 //! diverging_color(t: f32) -> [u8; 3]               // t in [-1, 1], cool-warm
-//! auto_exposure(&mut RelightTexture) -> Result<f32, RenderError>
+//! auto_exposure(&mut RelightTexture) -> Result<f32, RenderError>   // zenith light
+//! comparison.exposure_at(&mut Renderer, &LightSet, &ViewOptions) -> Result<f32, RenderError>
+//! exposure_for_linear(rgba: &[f32]) -> Option<f32>  // a frame rendered at exposure 1
 //! ```
 //!
 //! All views are in the golden frame: the sample's planes are warped with
@@ -133,11 +135,25 @@ pub struct DefectBox {
 pub struct DifferenceView {
     /// Heatmap with the legend strip below it.
     pub image: RgbaImage,
-    /// The exposed linear difference (sample − golden) at full red; −scale
-    /// at full blue.
+    /// The difference (sample − golden) at full red; −scale at full blue,
+    /// in [`DifferenceView::unit`]s.
     pub scale: f32,
+    /// `"z"`: the difference divided by the golden parts' spread under the
+    /// same light (the units compare judges in; the scale is
+    /// `threshold_high`, the same for every view of a comparison);
+    /// `"linear"`: exposed linear radiance (a golden model without
+    /// `spread.abtf`, or a sweep's explicit scale).
+    pub unit: &'static str,
     /// Rows of `image` taken by the legend (0 when too small for one).
     pub legend_rows: u32,
+}
+
+/// Which texture of a comparison a frame shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Which {
+    Golden,
+    Sample,
+    Spread,
 }
 
 /// An opened compare folder ready to render.
@@ -151,6 +167,10 @@ pub struct Comparison {
     anomaly: Vec<f32>,
     mask: Vec<bool>,
     exposure: f32,
+    /// The golden spread (`spread.abtf`), for differences in z.
+    spread: Option<RelightTexture>,
+    /// Automatic exposures already found, by light, mesh, camera and size.
+    exposures: Vec<(String, f32)>,
     meshes: Vec<(MeshKind, Mesh)>,
     situations: Vec<(f64, f64, f64)>,
 }
@@ -284,6 +304,17 @@ impl Comparison {
         let defects = read_defects(&dir.join("defects.csv"))?;
         let situations = read_situations(&dir.join("situations.csv")).unwrap_or_default();
         let exposure = auto_exposure(&mut golden)?;
+        // The spread, where the model has one of the same layout (older
+        // models, and a spread that does not fit, give linear differences).
+        let spread_path = summary.golden_dir.join(crate::golden::SPREAD_FILE);
+        let spread = if spread_path.is_file() {
+            RelightTexture::open(&spread_path).ok().filter(|t| {
+                (t.width(), t.height(), t.situation_count())
+                    == (golden.width(), golden.height(), golden.situation_count())
+            })
+        } else {
+            None
+        };
         Ok(Comparison {
             dir: dir.to_path_buf(),
             summary,
@@ -293,6 +324,8 @@ impl Comparison {
             anomaly,
             mask,
             exposure,
+            spread,
+            exposures: Vec::new(),
             meshes: Vec::new(),
             situations,
         })
@@ -310,10 +343,48 @@ impl Comparison {
         &self.defects
     }
 
-    /// The exposure every view uses unless [`ViewOptions::exposure`] says
-    /// otherwise (see [`auto_exposure`]).
+    /// The golden part's exposure under the zenith light ([`auto_exposure`]);
+    /// views without [`ViewOptions::exposure`] use
+    /// [`Comparison::exposure_at`] instead.
     pub fn exposure(&self) -> f32 {
         self.exposure
+    }
+
+    /// The automatic exposure of a view: the golden part rendered under
+    /// `lights` as the view shows it (at most 128 px across), exposed by
+    /// [`exposure_for_linear`]; golden and sample views share it, so
+    /// brightness differences stay visible. Cached per light and view.
+    pub fn exposure_at(
+        &mut self,
+        r: &mut Renderer,
+        lights: &LightSet,
+        opts: &ViewOptions,
+    ) -> Result<f32, RenderError> {
+        let key = format!("{lights:?}|{:?}|{:?}", opts.mesh, opts.camera);
+        if let Some((_, e)) = self.exposures.iter().find(|(k, _)| *k == key) {
+            return Ok(*e);
+        }
+        let mesh = self.mesh(&opts.mesh)?;
+        let (w, h) = self.size();
+        let (fw, fh) = (
+            if opts.width == 0 { w } else { opts.width },
+            if opts.height == 0 { h } else { opts.height },
+        );
+        let k = (fw.max(fh) as f32 / 128.0).max(1.0);
+        let spec = FrameSpec {
+            width: ((fw as f32 / k).round() as u32).max(1),
+            height: ((fh as f32 / k).round() as u32).max(1),
+            camera: opts.camera,
+            exposure: 1.0,
+            output: Output::Linear,
+        };
+        let f = r.render(&mut self.golden, &mesh, lights, &spec)?;
+        let e = f
+            .linear()
+            .and_then(exposure_for_linear)
+            .unwrap_or(self.exposure);
+        self.exposures.push((key, e));
+        Ok(e)
     }
 
     /// Width and height of the golden frame (ABTF pixels).
@@ -352,13 +423,13 @@ impl Comparison {
         Ok(m)
     }
 
-    fn spec(&self, opts: &ViewOptions, output: Output) -> FrameSpec {
+    fn spec(&self, opts: &ViewOptions, output: Output, exposure: f32) -> FrameSpec {
         let (w, h) = self.size();
         FrameSpec {
             width: if opts.width == 0 { w } else { opts.width },
             height: if opts.height == 0 { h } else { opts.height },
             camera: opts.camera,
-            exposure: opts.exposure.unwrap_or(self.exposure),
+            exposure,
             output,
         }
     }
@@ -366,17 +437,24 @@ impl Comparison {
     fn render_one(
         &mut self,
         r: &mut Renderer,
-        golden: bool,
+        which: Which,
         lights: &LightSet,
         opts: &ViewOptions,
         output: Output,
     ) -> Result<super::Frame, RenderError> {
+        let exposure = match opts.exposure {
+            Some(e) => e,
+            None => self.exposure_at(r, lights, opts)?,
+        };
         let mesh = self.mesh(&opts.mesh)?;
-        let spec = self.spec(opts, output);
-        let tex = if golden {
-            &mut self.golden
-        } else {
-            &mut self.sample
+        let spec = self.spec(opts, output, exposure);
+        let tex = match which {
+            Which::Golden => &mut self.golden,
+            Which::Sample => &mut self.sample,
+            Which::Spread => match self.spread.as_mut() {
+                Some(t) => t,
+                None => return Err(RenderError::Gpu("no spread texture".into())),
+            },
         };
         r.render(tex, &mesh, lights, &spec)
     }
@@ -388,7 +466,7 @@ impl Comparison {
         lights: &LightSet,
         opts: &ViewOptions,
     ) -> Result<RgbaImage, RenderError> {
-        let f = self.render_one(r, true, lights, opts, Output::Srgb8)?;
+        let f = self.render_one(r, Which::Golden, lights, opts, Output::Srgb8)?;
         Ok(on_background(f.to_rgba8()))
     }
 
@@ -399,7 +477,7 @@ impl Comparison {
         lights: &LightSet,
         opts: &ViewOptions,
     ) -> Result<RgbaImage, RenderError> {
-        let f = self.render_one(r, false, lights, opts, Output::Srgb8)?;
+        let f = self.render_one(r, Which::Sample, lights, opts, Output::Srgb8)?;
         let mut img = on_background(f.to_rgba8());
         // Where the warp had no sample data, show the background, not black.
         let invalid = self.invalid_pixels(opts, f.width, f.height)?;
@@ -423,8 +501,10 @@ impl Comparison {
         Ok(hstack(&[g, s], 4))
     }
 
-    /// The signed difference heatmap (sample − golden, exposed linear RGB
-    /// mean) with its legend; the scale is the 99th percentile of |difference|.
+    /// The signed difference heatmap with its legend: sample − golden over
+    /// the golden spread under the same light, in z, at ±`threshold_high`
+    /// (the same scale for every view of the comparison); without a spread,
+    /// the exposed linear RGB mean at the 99th percentile of |difference|.
     pub fn difference(
         &mut self,
         r: &mut Renderer,
@@ -435,9 +515,10 @@ impl Comparison {
     }
 
     /// [`Comparison::difference`] with a fixed `scale` (exposed linear units
-    /// at full colour; None: the 99th percentile of |difference|, so a sweep
-    /// can pass one scale for all frames). Pixels where the warped sample
-    /// has no data are drawn grey.
+    /// at full colour, so a sweep can pass one scale for all frames; None:
+    /// z at ±`threshold_high` where the model has a spread, else the 99th
+    /// percentile of |difference|). Pixels where the warped sample has no
+    /// data are drawn grey.
     pub fn difference_view(
         &mut self,
         r: &mut Renderer,
@@ -445,13 +526,22 @@ impl Comparison {
         opts: &ViewOptions,
         scale: Option<f32>,
     ) -> Result<DifferenceView, RenderError> {
-        let g = self.render_one(r, true, lights, opts, Output::Linear)?;
-        let s = self.render_one(r, false, lights, opts, Output::Linear)?;
+        let g = self.render_one(r, Which::Golden, lights, opts, Output::Linear)?;
+        let s = self.render_one(r, Which::Sample, lights, opts, Output::Linear)?;
+        let fixed = scale.filter(|s| s.is_finite() && *s > 0.0);
+        // In z where the model has a spread and no linear scale was asked.
+        let sd = match (&self.spread, fixed) {
+            (Some(_), None) => {
+                Some(self.render_one(r, Which::Spread, lights, opts, Output::Linear)?)
+            }
+            _ => None,
+        };
         let (w, h) = (g.width, g.height);
         let (gl, sl) = match (g.linear(), s.linear()) {
             (Some(a), Some(b)) => (a, b),
             _ => return Err(RenderError::Gpu("linear frame expected".into())),
         };
+        let dl = sd.as_ref().and_then(|f| f.linear());
         // Which output pixels see a texel the warped sample has no data for.
         let invalid = self.invalid_pixels(opts, w, h)?;
         let npx = w as usize * h as usize;
@@ -459,12 +549,31 @@ impl Comparison {
         for i in 0..npx {
             let (a, b) = (&gl[4 * i..4 * i + 4], &sl[4 * i..4 * i + 4]);
             if a[3] > 0.0 && !invalid.get(i).copied().unwrap_or(false) {
-                diff[i] = ((b[0] - a[0]) + (b[1] - a[1]) + (b[2] - a[2])) / 3.0;
+                diff[i] = match dl {
+                    // Mean z over the channels that have a spread.
+                    Some(d) => {
+                        let (mut sum, mut n) = (0f32, 0u32);
+                        for c in 0..3 {
+                            let sig = d[4 * i + c];
+                            if sig.is_finite() && sig > 0.0 {
+                                sum += (b[c] - a[c]) / sig;
+                                n += 1;
+                            }
+                        }
+                        if n > 0 { sum / n as f32 } else { f32::NAN }
+                    }
+                    None => ((b[0] - a[0]) + (b[1] - a[1]) + (b[2] - a[2])) / 3.0,
+                };
             }
         }
-        let scale = match scale {
-            Some(s) if s.is_finite() && s > 0.0 => s,
-            _ => {
+        let unit = if dl.is_some() { "z" } else { "linear" };
+        let z_scale = (self.summary.threshold_high > 0.0)
+            .then_some(self.summary.threshold_high as f32)
+            .unwrap_or(6.0);
+        let scale = match (fixed, dl) {
+            (Some(s), _) => s,
+            (None, Some(_)) => z_scale,
+            (None, None) => {
                 let mut mags: Vec<f32> = diff
                     .iter()
                     .filter(|d| d.is_finite())
@@ -489,11 +598,12 @@ impl Comparison {
                 img.put_pixel(x, y, Rgba([96, 96, 96, 255]));
             }
         }
-        let legend = legend_strip(w, scale);
+        let legend = legend_strip(w, scale, unit);
         let legend_rows = legend.height();
         Ok(DifferenceView {
             image: vstack(&img, &legend),
             scale,
+            unit,
             legend_rows,
         })
     }
@@ -696,6 +806,33 @@ impl Comparison {
 /// channel (for scattered tables: the blend at the zenith) to 0.8 of
 /// display white: the part as seen from near the zenith fills the display
 /// range, highlights under grazing light may clip.
+/// The exposure of a linear RGBA frame rendered at exposure 1, from the
+/// covered pixels' brightest channel: the 99th percentile maps to 0.8, with
+/// the median kept between 0.18 and 0.30 (sRGB grey 118-149, a photograph's
+/// mid-tones: a flat matte part is not washed out, highlights do not leave
+/// the part dark), but never so bright that more than a tenth of the part
+/// clips (the 90th percentile stays ≤ 0.95). `None` for a frame with
+/// nothing lit.
+pub fn exposure_for_linear(rgba: &[f32]) -> Option<f32> {
+    let mut m: Vec<f32> = rgba
+        .chunks_exact(4)
+        .filter(|c| c[3] > 0.0)
+        .map(|c| c[0].max(c[1]).max(c[2]))
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .collect();
+    if m.is_empty() {
+        return None;
+    }
+    let n = m.len();
+    let mut q = |f: usize| {
+        let k = (n * f / 100).min(n - 1);
+        *m.select_nth_unstable_by(k, f32::total_cmp).1
+    };
+    let (p50, p90, p99) = (q(50), q(90), q(99));
+    let e = (0.8 / p99).clamp(0.18 / p50, 0.30 / p50).min(0.95 / p90);
+    (e.is_finite() && e > 0.0).then_some(e)
+}
+
 pub fn auto_exposure(texture: &mut RelightTexture) -> Result<f32, RenderError> {
     let pole = texture.zenith_plane()?;
     let mut m: Vec<f32> = pole
@@ -955,7 +1092,7 @@ pub fn diverging_color(t: f32) -> [u8; 3] {
 /// The legend below a difference heatmap: the colour bar from −scale to
 /// +scale with its end and centre values (in exposed linear units, where 1 is
 /// display white). Empty when narrower than 24 px.
-fn legend_strip(width: u32, scale: f32) -> RgbaImage {
+fn legend_strip(width: u32, scale: f32, unit: &str) -> RgbaImage {
     if width < 24 {
         return RgbaImage::new(width.max(1), 0);
     }
@@ -974,7 +1111,11 @@ fn legend_strip(width: u32, scale: f32) -> RgbaImage {
     let white = Rgba([230, 230, 230, 255]);
     let ty = i64::from(bar_h + 4);
     let lo = format!("-{}", short_number(scale));
-    let hi = format!("+{}", short_number(scale));
+    let hi = if unit == "z" {
+        format!("+{} z", short_number(scale))
+    } else {
+        format!("+{}", short_number(scale))
+    };
     draw_text(&mut img, &lo, i64::from(x0), ty, text_scale, white);
     let cw = text_width("0", text_scale);
     draw_text(
@@ -1120,10 +1261,10 @@ mod tests {
 
     #[test]
     fn legend_and_stacks_have_expected_sizes() {
-        let l = legend_strip(300, 0.125);
+        let l = legend_strip(300, 0.125, "linear");
         assert_eq!(l.width(), 300);
         assert!(l.height() > 10);
-        assert_eq!(legend_strip(10, 1.0).height(), 0);
+        assert_eq!(legend_strip(10, 1.0, "linear").height(), 0);
         let a = RgbaImage::new(3, 2);
         let b = RgbaImage::new(5, 4);
         let s = hstack(&[a, b], 2);

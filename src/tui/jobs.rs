@@ -1201,19 +1201,14 @@ fn render_worker(rx: Receiver<RenderRequest>, tx: Sender<JobMsg>) {
                 return Err("no comparison open".into());
             };
             let lights = LightSet::directional(req.theta_deg, req.phi_deg);
-            // Shared by golden and sample: the comparison's exposure, raised
-            // by 1 / cos θ (at most 8×) so grazing lights, which bring less
-            // irradiance, still show the surface.
-            let cos = req.theta_deg.to_radians().cos().max(0.125) as f32;
             // Rendered at SUPERSAMPLE × the cell size and box-averaged down:
             // a 1-2 px scratch then still darkens or brightens its cells
             // instead of falling between the samples.
             let (tw, th) = (req.width_px.max(1), req.height_px.max(1));
             let ss = SUPERSAMPLE.min(512 / tw.max(th)).max(1);
-            let mut vo = ViewOptions {
-                exposure: Some(cmp.exposure() / cos),
-                ..ViewOptions::top(tw * ss, th * ss)
-            };
+            // Exposure: automatic at this light (`Comparison::exposure_at`),
+            // shared by golden and sample.
+            let mut vo = ViewOptions::top(tw * ss, th * ss);
             if let Some(id) = req.zoom_defect {
                 let (w, h) = cmp.size();
                 if let Some(d) = cmp.defects().iter().find(|d| d.id == id) {
