@@ -2,7 +2,7 @@
 
 use abtf_inspect::abtf::{self, AbtfReader, SampleType};
 use abtf_inspect::build::{BuildOptions, BuildReport, build_abtf};
-use abtf_inspect::golden::{GoldenOptions, build_golden, extend_golden};
+use abtf_inspect::golden::{GoldenOptions, build_golden};
 use abtf_inspect::inspect::{CompareOptions, CompareResult, Verdict, compare};
 use abtf_inspect::profile::{Profile, Resample, SituationSelection};
 use abtf_inspect::rig::FrameSource;
@@ -17,11 +17,91 @@ use std::process::ExitCode;
 #[command(
     name = "abtf-inspect",
     version,
-    about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig)"
+    about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig)",
+    long_about = "Surface-damage inspection from approximate BTFs (multi-light turntable rig).\n\nWith no command, opens the operator station (a terminal UI: scan, PASS/FAIL, views, reports, history; docs/tui.md). Exit status: 0 success (compare: pass), 1 compare verdict fail, 2 error. Contracts: docs/DESIGN.md."
 )]
 struct Cli {
+    /// No progress bars on stderr (they are hidden anyway when stderr is
+    /// not a terminal).
+    #[arg(long, global = true)]
+    quiet: bool,
     #[command(subcommand)]
     command: Option<Command>,
+}
+
+/// Progress on stderr for the long commands: drawn only when stderr is a
+/// terminal and `--quiet` is not given.
+mod progress {
+    use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    static QUIET: AtomicBool = AtomicBool::new(false);
+
+    pub fn set_quiet(q: bool) {
+        QUIET.store(q, Ordering::Relaxed);
+    }
+
+    fn target() -> ProgressDrawTarget {
+        if QUIET.load(Ordering::Relaxed) {
+            ProgressDrawTarget::hidden()
+        } else {
+            // indicatif hides it when stderr is not a terminal.
+            ProgressDrawTarget::stderr()
+        }
+    }
+
+    /// A bar of `total` steps labelled `what`.
+    pub fn bar(total: u64, what: &str) -> ProgressBar {
+        let b = ProgressBar::with_draw_target(Some(total), target());
+        b.set_style(
+            ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        b.set_message(what.to_string());
+        b
+    }
+
+    /// A spinner with the elapsed time, for steps without a count.
+    pub fn spinner(what: &str) -> ProgressBar {
+        let b = ProgressBar::with_draw_target(None, target());
+        b.set_style(
+            ProgressStyle::with_template("{spinner} {msg} {elapsed}")
+                .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+        );
+        b.set_message(what.to_string());
+        b.enable_steady_tick(std::time::Duration::from_millis(120));
+        b
+    }
+}
+
+/// A [`FrameSource`] that advances a progress bar per frame loaded.
+struct BarSource<'a> {
+    inner: &'a dyn abtf_inspect::rig::FrameSource,
+    bar: indicatif::ProgressBar,
+}
+
+impl abtf_inspect::rig::FrameSource for BarSource<'_> {
+    fn geometry(&self) -> &abtf_inspect::rig::CaptureGeometry {
+        self.inner.geometry()
+    }
+    fn frames(&self) -> &[abtf_inspect::rig::FrameInfo] {
+        self.inner.frames()
+    }
+    fn load(
+        &self,
+        index: usize,
+    ) -> Result<abtf_inspect::image_buf::ImageF32, abtf_inspect::rig::RigError> {
+        let r = self.inner.load(index);
+        self.bar.inc(1);
+        r
+    }
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+    fn sensor(&self) -> Option<abtf_inspect::rig::DeclaredSensor> {
+        self.inner.sensor()
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -244,13 +324,14 @@ pub fn main_with_args(args: impl IntoIterator<Item = std::ffi::OsString>) -> Exi
         Ok(Outcome::Ok) => ExitCode::SUCCESS,
         Ok(Outcome::Fail) => ExitCode::from(1),
         Err(e) => {
-            eprintln!("abtf-inspect: error: {e:#}");
+            eprintln!("abtf-inspect: error: {}", error_text(&e));
             ExitCode::from(2)
         }
     }
 }
 
 fn run(cli: Cli) -> Result<Outcome> {
+    progress::set_quiet(cli.quiet);
     let Some(command) = cli.command else {
         abtf_inspect::tui::run(&abtf_inspect::tui::TuiOptions::default())?;
         return Ok(Outcome::Ok);
@@ -310,7 +391,7 @@ fn run(cli: Cli) -> Result<Outcome> {
             if let Some(s) = sample_type {
                 opts.sample_type = s.into();
             }
-            let report = build_abtf(&rig, &opts, &out)
+            let report = build_from(&rig, &opts, None, &out)
                 .with_context(|| format!("cannot build {}", out.display()))?;
             print_build(&report);
             Ok(Outcome::Ok)
@@ -342,13 +423,33 @@ fn run(cli: Cli) -> Result<Outcome> {
             opts.replace = replace;
             opts.audit.reason = reason.clone().unwrap_or_default();
             if extend {
-                opts.audit.verdicts = judge_before_extending(&out, &parts, force, reason.as_deref())?;
+                opts.audit.verdicts =
+                    judge_before_extending(&out, &parts, force, reason.as_deref())?;
             }
-            let r = if extend {
-                extend_golden(&out, &parts, &opts)?
-            } else {
-                build_golden(&parts, &out, &opts)?
+            let bar = progress::bar(0, "golden");
+            let on_progress = |p: &abtf_inspect::golden::GoldenProgress| {
+                use abtf_inspect::golden::GoldenProgress as G;
+                match p {
+                    G::RegistrationImages { done, total } => {
+                        bar.set_message("registering");
+                        bar.set_length(*total as u64);
+                        bar.set_position(*done as u64);
+                    }
+                    G::Planes { done, total } => {
+                        bar.set_message("situations");
+                        bar.set_length(*total as u64);
+                        bar.set_position(*done as u64);
+                    }
+                    _ => {}
+                }
             };
+            let r = if extend {
+                abtf_inspect::golden::extend_golden_with_progress(&out, &parts, &opts, &on_progress)
+            } else {
+                abtf_inspect::golden::build_golden_with_progress(&parts, &out, &opts, &on_progress)
+            };
+            bar.finish_and_clear();
+            let r = r?;
             let version = abtf_inspect::golden::audit::version_of(&r.path).unwrap_or_default();
             println!(
                 "golden model {}: {} parts ({} added), {} situations, {}×{}×{}, in {:.2} s; version {}",
@@ -419,7 +520,10 @@ fn run(cli: Cli) -> Result<Outcome> {
             Ok(Outcome::Ok)
         }
         Command::Report(args) => {
-            abtf_inspect::report::run_cli(&args)?;
+            let spin = progress::spinner("writing the report");
+            let r = abtf_inspect::report::run_cli(&args);
+            spin.finish_and_clear();
+            r?;
             Ok(Outcome::Ok)
         }
         Command::Info { file, no_verify } => {
@@ -446,7 +550,10 @@ fn run(cli: Cli) -> Result<Outcome> {
             Ok(Outcome::Ok)
         }
         Command::Render(args) => {
-            abtf_inspect::render::cli::run(&args)?;
+            let spin = progress::spinner("rendering");
+            let r = abtf_inspect::render::cli::run(&args);
+            spin.finish_and_clear();
+            r?;
             Ok(Outcome::Ok)
         }
         Command::History(args) => {
@@ -675,12 +782,18 @@ fn judge_before_extending(
                     }
                     Verdict::Invalid => format!(
                         "no verdict ({})",
-                        r.evidence.cause.as_deref().unwrap_or("too little was scored")
+                        r.evidence
+                            .cause
+                            .as_deref()
+                            .unwrap_or("too little was scored")
                     ),
                 };
                 (r.verdict.name().to_string(), why)
             }
-            Err(e) => ("unknown".to_string(), format!("could not be compared ({e:#})")),
+            Err(e) => (
+                "unknown".to_string(),
+                format!("could not be compared ({e:#})"),
+            ),
         };
         if verdict != "pass" {
             eprintln!("{}: {why} against golden version {version}", part.display());
@@ -786,6 +899,24 @@ fn remove_golden_parts(golden: &Path, remove: &[String], reason: Option<&str>) -
         abtf_inspect::golden::audit::short_version(&before)
     );
     Ok(Outcome::Ok)
+}
+
+/// The error and its causes joined by ": ", each said once: a library
+/// error that already writes its cause into its message (`{path}:
+/// {source}`) does not get it again from the chain.
+fn error_text(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let c = cause.to_string();
+        if text.contains(&c) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&c);
+    }
+    text
 }
 
 fn load_profile(arg: &str) -> Result<Profile> {
@@ -918,6 +1049,12 @@ fn build_from(
     keep: Option<&Path>,
     out: &Path,
 ) -> Result<BuildReport> {
+    let bar = progress::bar(src.frames().len() as u64, "situations");
+    let counted = BarSource {
+        inner: src,
+        bar: bar.clone(),
+    };
+    let src: &dyn FrameSource = &counted;
     let report = match keep {
         Some(dir) => {
             let tee = TeeSource::new(src, dir)?;

@@ -244,9 +244,15 @@ impl HistoryFilter {
     pub fn matches(&self, r: &HistoryRecord) -> bool {
         let t = self.text.trim().to_lowercase();
         t.is_empty()
-            || [&r.part_id, &r.verdict, &r.profile, &r.golden, &r.golden_version]
-                .iter()
-                .any(|f| f.to_lowercase().contains(&t))
+            || [
+                &r.part_id,
+                &r.verdict,
+                &r.profile,
+                &r.golden,
+                &r.golden_version,
+            ]
+            .iter()
+            .any(|f| f.to_lowercase().contains(&t))
     }
 }
 
@@ -449,9 +455,7 @@ impl History {
             for (name, def) in ADDED_COLUMNS {
                 if !self.has_column(name)? {
                     self.conn
-                        .execute_batch(&format!(
-                            "ALTER TABLE inspections ADD COLUMN {name} {def}"
-                        ))
+                        .execute_batch(&format!("ALTER TABLE inspections ADD COLUMN {name} {def}"))
                         .map_err(e)?;
                 }
             }

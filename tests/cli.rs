@@ -428,11 +428,17 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
         .to_string();
     assert_eq!(version.len(), 16, "{version}");
     assert_eq!(csv.lines().count(), 3, "{csv}");
-    assert!(csv.lines().next().unwrap().ends_with("golden_version,golden_is_current"));
+    assert!(
+        csv.lines()
+            .next()
+            .unwrap()
+            .ends_with("golden_version,golden_is_current")
+    );
     for verdict in ["fail", "pass"] {
         assert!(
             csv.lines()
-                .any(|l| l.contains(&format!(",{verdict},")) && l.contains(&format!("{version},yes"))),
+                .any(|l| l.contains(&format!(",{verdict},"))
+                    && l.contains(&format!("{version},yes"))),
             "{verdict}: {csv}"
         );
     }
@@ -441,6 +447,37 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("0 inspections"), "{}", text(&o));
     assert!(!p("none.sqlite").exists(), "listing creates nothing");
+
+    // Arguments out of range are named errors, and an OS error is said once.
+    fails(
+        &[
+            "compare",
+            "--golden",
+            s(&golden),
+            "--sample",
+            s(&fine),
+            "--out",
+            s(&p("cmp-x")),
+            "--situations",
+            "auto:100000",
+            "--no-history",
+        ],
+        "auto:100000",
+    );
+    fails(
+        &[
+            "render",
+            s(&fine),
+            "--light",
+            "95,30",
+            "--out",
+            s(&p("x.png")),
+        ],
+        "95",
+    );
+    let o = run(&["info", s(&p("no-such.abtf"))]);
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(text(&o).matches("os error 2").count(), 1, "{}", text(&o));
 
     // A part of another product does not register: exit 2, no verdict.
     let other = p("other.toml");

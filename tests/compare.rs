@@ -29,9 +29,16 @@ static FIXTURE: OnceLock<Fixture> = OnceLock::new();
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
 /// Identical parts: these tests check what `compare` does with a part;
-/// how good parts differ is `eval`'s measurement.
+/// how good parts differ is `eval`'s measurement. The thresholds are the
+/// fixed 6 / 3 these tests were written for (the shipped quick profile
+/// leaves them to the golden model's calibration, which on identical parts
+/// and three golden parts gives lower ones).
 fn quick() -> Profile {
-    common::quick_identical_parts()
+    let mut p = common::quick_identical_parts();
+    p.inspection.threshold_high = 6.0;
+    p.inspection.threshold_low = 3.0;
+    p.inspection.explicit_thresholds = true;
+    p
 }
 
 /// Scan a part with `profile` into `dir` and build its ABTF.

@@ -278,7 +278,14 @@ fn symlinked_outputs_are_resolved_and_said() {
     let glink = root.path().join("glink");
     std::os::unix::fs::symlink(&model, &glink).unwrap();
     let o = run(&[
-        "golden", "--extend", "--out", s(&glink), s(&f.bad), "--force", "--reason", "a second part, whatever it is",
+        "golden",
+        "--extend",
+        "--out",
+        s(&glink),
+        s(&f.bad),
+        "--force",
+        "--reason",
+        "a second part, whatever it is",
     ]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("symbolic link"), "{}", text(&o));
@@ -563,7 +570,14 @@ fn interrupts_remove_temporaries_and_stale_ones_are_swept() {
     std::fs::create_dir(&stale_dir).unwrap();
     std::fs::write(stale_dir.join("mean.abtf"), b"x").unwrap();
     let o = run(&[
-        "golden", "--extend", "--out", s(&model), s(&f.bad), "--force", "--reason", "a second part, whatever it is",
+        "golden",
+        "--extend",
+        "--out",
+        s(&model),
+        s(&f.bad),
+        "--force",
+        "--reason",
+        "a second part, whatever it is",
     ]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("interrupted run"), "{}", text(&o));
@@ -584,21 +598,37 @@ fn a_failing_part_joins_the_golden_model_only_on_purpose_and_is_logged() {
     let audit = || std::fs::read_to_string(model.join("audit.csv")).unwrap_or_default();
     let log0 = audit();
     assert_eq!(log0.lines().count(), 2, "header and one build row:\n{log0}");
-    assert!(log0.lines().nth(1).unwrap().contains(",build,fine,"), "{log0}");
+    assert!(
+        log0.lines().nth(1).unwrap().contains(",build,fine,"),
+        "{log0}"
+    );
     // The damaged part is refused, naming its verdict; nothing changes.
     fails(
         &["golden", "--extend", "--out", s(&model), s(&f.bad)],
         &["bad.abtf", "FAIL", "did not pass", "--force --reason"],
     );
     fails(
-        &["golden", "--extend", "--out", s(&model), s(&f.bad), "--force"],
+        &[
+            "golden",
+            "--extend",
+            "--out",
+            s(&model),
+            s(&f.bad),
+            "--force",
+        ],
         &["--reason"],
     );
     assert_eq!(json(&model.join("golden.json")), v0, "model unchanged");
     assert_eq!(audit(), log0, "log unchanged");
     // On purpose, with a reason: added, and the log says so.
     let o = run(&[
-        "golden", "--extend", "--out", s(&model), s(&f.bad), "--force", "--reason",
+        "golden",
+        "--extend",
+        "--out",
+        s(&model),
+        s(&f.bad),
+        "--force",
+        "--reason",
         "customer accepts this dent",
     ]);
     assert!(o.status.success(), "{}", text(&o));
@@ -614,7 +644,13 @@ fn a_failing_part_joins_the_golden_model_only_on_purpose_and_is_logged() {
     // compare names the version it judged against.
     let cmp = root.path().join("cmp");
     let o = run(&[
-        "compare", "--golden", s(&model), "--sample", s(&f.good), "--out", s(&cmp),
+        "compare",
+        "--golden",
+        s(&model),
+        "--sample",
+        s(&f.good),
+        "--out",
+        s(&cmp),
         "--no-history",
     ]);
     assert!(o.status.code().is_some_and(|c| c < 2), "{}", text(&o));
@@ -625,17 +661,35 @@ fn a_failing_part_joins_the_golden_model_only_on_purpose_and_is_logged() {
         &["holds no part", "nobody", "fine, bad"],
     );
     let o = run(&[
-        "golden", "--remove", "bad", "--out", s(&model), "--reason", "dent after all",
+        "golden",
+        "--remove",
+        "bad",
+        "--out",
+        s(&model),
+        "--reason",
+        "dent after all",
     ]);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(json(&model.join("golden.json"))["part_count"], 1);
     let log2 = audit();
     assert!(log2.starts_with(&log1));
-    assert!(log2.lines().nth(3).unwrap().contains(",remove,bad,"), "{log2}");
+    assert!(
+        log2.lines().nth(3).unwrap().contains(",remove,bad,"),
+        "{log2}"
+    );
     // A damaged log is an error naming it, not an empty history.
     std::fs::write(model.join("audit.csv"), "time_utc,action\n").unwrap();
     fails(
-        &["compare", "--golden", s(&model), "--sample", s(&f.good), "--out", s(&cmp), "--no-history"],
+        &[
+            "compare",
+            "--golden",
+            s(&model),
+            "--sample",
+            s(&f.good),
+            "--out",
+            s(&cmp),
+            "--no-history",
+        ],
         &["audit.csv", "line 1"],
     );
 }

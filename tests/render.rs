@@ -601,7 +601,12 @@ fn comparison_views_of_a_compare_folder() {
         // every view of the comparison, whatever the light.
         assert_eq!(d.unit, "z");
         let other = cmp
-            .difference_view(r, &abtf_inspect::render::LightSet::directional(30.0, 200.0), &opts, None)
+            .difference_view(
+                r,
+                &abtf_inspect::render::LightSet::directional(30.0, 200.0),
+                &opts,
+                None,
+            )
             .expect("difference");
         assert_eq!(other.scale, d.scale, "one scale per comparison");
         // Golden views are exposed at their light: neither near black nor
@@ -610,7 +615,10 @@ fn comparison_views_of_a_compare_folder() {
             let l = abtf_inspect::render::LightSet::directional(t, p);
             let g = cmp.golden(r, &l, &opts).expect("golden");
             let m = mean_grey(&g);
-            assert!((60.0..190.0).contains(&m), "golden at θ {t} φ {p}: mean grey {m:.1}");
+            assert!(
+                (60.0..190.0).contains(&m),
+                "golden at θ {t} φ {p}: mean grey {m:.1}"
+            );
         }
         let o = cmp
             .overlay(r, &lights, &ViewOptions::default())
@@ -675,7 +683,10 @@ fn cli_renders_and_names_bad_arguments() {
     // The README's first render is exposed at its light: mid-grey, not
     // near black (22-35 of 255 before) nor white.
     let m = mean_grey(&v);
-    assert!((60.0..190.0).contains(&m), "render --light 60,30: mean grey {m:.1}");
+    assert!(
+        (60.0..190.0).contains(&m),
+        "render --light 60,30: mean grey {m:.1}"
+    );
 
     let o = bin()
         .env("WGPU_BACKEND", "cpu")

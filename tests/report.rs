@@ -133,7 +133,11 @@ fn report_of_a_damaged_part_shows_every_section() {
     let cmp = compared("damaged", "DAMAGED-1", 101, true);
     let root = tempfile::tempdir().expect("temp dir");
     let out = root.path().join("reports/r1");
-    let text = run_report(root.path(), &["--compare", s(&cmp), "--out", s(&out)]);
+    let index_dir = root.path().join("reports");
+    let text = run_report(
+        root.path(),
+        &["--compare", s(&cmp), "--out", s(&out), "--index", s(&index_dir)],
+    );
     assert!(text.contains("index.html"), "{text}");
 
     let page = std::fs::read_to_string(out.join("index.html")).expect("index.html");
@@ -499,4 +503,54 @@ fn measure_default() {
     }
     totals.sort_by(f64::total_cmp);
     println!("median total {:.3} s", totals[1]);
+}
+
+/// `report --out D` writes nothing outside D; `--index DIR` adds the row to
+/// that folder's batch index (issue 16, item 5).
+#[test]
+fn report_out_writes_only_inside_its_folder() {
+    let cmp = compared("inside", "INSIDE-1", 311, false);
+    let root = tempfile::tempdir().expect("temp dir");
+    let parent = root.path().join("line");
+    std::fs::create_dir_all(&parent).expect("parent");
+    std::fs::write(parent.join("index.html"), b"the line's own page").expect("own page");
+    let out = parent.join("rep-good");
+    let o = bin()
+        .args(["report", "--compare"])
+        .arg(&cmp)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("run");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut names: Vec<String> = std::fs::read_dir(&parent)
+        .expect("parent")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["index.html", "rep-good"],
+        "only the report folder was added"
+    );
+    assert_eq!(
+        std::fs::read(parent.join("index.html")).expect("own page"),
+        b"the line's own page"
+    );
+    assert!(out.join("index.html").is_file());
+    // With --index the batch index goes where it is told.
+    let batch = root.path().join("batch");
+    let o = bin()
+        .args(["report", "--compare"])
+        .arg(&cmp)
+        .arg("--out")
+        .arg(&out)
+        .arg("--index")
+        .arg(&batch)
+        .output()
+        .expect("run");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = std::fs::read_to_string(batch.join("index.csv")).expect("index");
+    assert!(rows.contains("INSIDE-1"), "{rows}");
 }

@@ -34,8 +34,8 @@ mod noise;
 pub mod noise_fit;
 mod welford;
 
-pub use builder::{registration_image, registration_image_of};
 pub use audit::{AUDIT_FILE, AuditAction, AuditNote, AuditRow};
+pub use builder::{registration_image, registration_image_of};
 pub use calibration::ThresholdCalibration;
 pub use model::{
     COHERENT_FILE, COUNT_FILE, FORMAT, FORMAT_VERSION, GoldenInfo, GoldenModel, GoldenPart,

@@ -975,6 +975,11 @@ impl ScorePlan {
         let all: Vec<usize> = (0..n).collect();
         let selected = match selection {
             SituationSelection::All => all,
+            SituationSelection::Auto(k) if *k > n => {
+                return Err(PlanError::Selection(format!(
+                    "auto:{k} asks for more situations than the golden model has ({n}): use all, or auto:N with N ≤ {n}"
+                )));
+            }
             SituationSelection::Auto(k) => {
                 auto_select(golden, *k, &all).map_err(PlanError::Abtf)?
             }

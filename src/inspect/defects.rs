@@ -579,7 +579,11 @@ mod tests {
             let speck3 = (14..17).contains(&x) && y == 5;
             let speck4 = (5..7).contains(&x) && (14..16).contains(&y);
             let blob = (29..32).contains(&x) && (9..12).contains(&y);
-            if speck1 || speck3 || speck4 || blob { 8.0 } else { 0.5 }
+            if speck1 || speck3 || speck4 || blob {
+                8.0
+            } else {
+                0.5
+            }
         });
         let seg = segment_with_core(&combined, Some(&plain), 40, 20, 6.0, 3.0, 0, 1.0);
         let at = |x, y| seg.mask.get_pixel(x, y)[0];

@@ -4,7 +4,7 @@
 //! ```text
 //! abtf-inspect render FILE --light THETA,PHI --out view.png
 //!     [--mesh plane|sphere|cylinder|X.obj] [--size WxH] [--camera top|orbit:AZ,EL[,DIST]]
-//!     [--light THETA,PHI[,I] | point:X,Y,Z[,I]]... [--exposure auto|E] [--backend auto|vulkan|gl|cpu]
+//!     [--light THETA,PHI[,I] | point:X,Y,Z[,I]]... [--exposure auto|K] [--backend auto|vulkan|gl|cpu]
 //! abtf-inspect render [SAMPLE.abtf] --compare DIR --view golden|sample|side|difference|overlay|sweep|defect:ID
 //!     --out view.png|sweep.gif [--golden G] [--frames N] ...
 //! ```
@@ -19,7 +19,8 @@
 use super::scene::{Camera, Light, LightSet, Mesh, MeshKind};
 use super::texture::RelightTexture;
 use super::views::{
-    Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, exposure_for_linear, write_gif,
+    Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, exposure_for_linear,
+    write_gif,
 };
 use super::{Backend, FrameSpec, Output, Renderer};
 use anyhow::{Context, Result, anyhow, bail};
@@ -45,7 +46,10 @@ pub struct RenderArgs {
     /// top (the rig camera) or orbit:AZ,EL[,DIST_MM].
     #[arg(long, default_value = "top")]
     pub camera: String,
-    /// auto (from the pole plane) or a factor on the linear radiance.
+    /// auto, or a factor K on the automatic exposure (2 = one stop
+    /// brighter, 0.5 one darker). Automatic: the golden (or the file's)
+    /// view under the same lights, its 99th percentile at 0.8 and its
+    /// median at sRGB grey 118-149 (docs/report.md).
     #[arg(long, default_value = "auto")]
     pub exposure: String,
     /// auto, vulkan, gl or cpu (auto also reads WGPU_BACKEND).
@@ -94,6 +98,18 @@ fn parse_lights(args: &RenderArgs) -> Result<Option<LightSet>> {
         .iter()
         .map(|s| s.parse::<Light>().map_err(|m| anyhow!("--light: {m}")))
         .collect::<Result<Vec<_>>>()?;
+    // A directional light below a flat part's horizon lights nothing (on a
+    // sphere or cylinder it still reaches the sides).
+    let flat = matches!(args.mesh.parse::<MeshKind>(), Ok(MeshKind::Plane));
+    for (s, l) in args.lights.iter().zip(&lights).filter(|_| flat) {
+        if let Light::Directional { theta_deg, .. } = l
+            && !(0.0..=90.0).contains(theta_deg)
+        {
+            bail!(
+                "--light {s}: θ {theta_deg}° is outside 0-90° (0 = along the normal, 90 = grazing); on the flat part a light below its horizon lights nothing"
+            );
+        }
+    }
     Ok(Some(LightSet::new(lights)))
 }
 
@@ -166,24 +182,22 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     let mesh = Mesh::for_kind(&mesh_kind, wm, hm)?;
     let (w, h) = size.unwrap_or((tex.width(), tex.height()));
     let lights = lights.unwrap_or_else(|| LightSet::directional(45.0, 0.0));
-    let exposure = match exposure {
-        Some(e) => e,
-        // Automatic: the view itself under its lights, at most 128 px
-        // across, exposed by its percentiles (`exposure_for_linear`).
-        None => {
-            let k = (w.max(h) as f32 / 128.0).max(1.0);
-            let probe = FrameSpec {
-                width: ((w as f32 / k).round() as u32).max(1),
-                height: ((h as f32 / k).round() as u32).max(1),
-                camera,
-                exposure: 1.0,
-                output: Output::Linear,
-            };
-            let f = renderer.render(&mut tex, &mesh, &lights, &probe)?;
-            match f.linear().and_then(exposure_for_linear) {
-                Some(e) => e,
-                None => auto_exposure(&mut tex)?,
-            }
+    // Automatic: the view itself under its lights, at most 128 px across,
+    // exposed by its percentiles (`exposure_for_linear`); --exposure K
+    // multiplies it.
+    let exposure = exposure.unwrap_or(1.0) * {
+        let k = (w.max(h) as f32 / 128.0).max(1.0);
+        let probe = FrameSpec {
+            width: ((w as f32 / k).round() as u32).max(1),
+            height: ((h as f32 / k).round() as u32).max(1),
+            camera,
+            exposure: 1.0,
+            output: Output::Linear,
+        };
+        let f = renderer.render(&mut tex, &mesh, &lights, &probe)?;
+        match f.linear().and_then(exposure_for_linear) {
+            Some(e) => e,
+            None => auto_exposure(&mut tex)?,
         }
     };
     let spec = FrameSpec {
@@ -231,14 +245,18 @@ fn run_view(
 ) -> Result<()> {
     let mut cmp = Comparison::open_with(dir, args.golden.as_deref(), args.file.as_deref())?;
     let (w, h) = size.unwrap_or((0, 0));
-    let opts = ViewOptions {
+    let mut opts = ViewOptions {
         width: w,
         height: h,
         mesh,
         camera,
-        exposure,
+        exposure: None,
     };
     let lights = lights.unwrap_or_else(|| cmp.default_lights());
+    // --exposure K: K times the automatic exposure at these lights.
+    if let Some(k) = exposure {
+        opts.exposure = Some(k * cmp.exposure_at(renderer, &lights, &opts)?);
+    }
     let img = match view.trim() {
         "golden" => cmp.golden(renderer, &lights, &opts)?,
         "sample" => cmp.sample(renderer, &lights, &opts)?,

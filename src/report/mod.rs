@@ -47,6 +47,11 @@ pub struct ReportArgs {
     /// Replace --out even when it is not a report folder.
     #[arg(long)]
     pub force: bool,
+    /// List the report in the batch index (index.html, index.csv) of this
+    /// folder. Default: reports/ for a default report folder; with --out,
+    /// no index (nothing is written outside --out).
+    #[arg(long, value_name = "DIR")]
+    pub index: Option<PathBuf>,
 }
 
 /// What can stop a report from being written.
@@ -98,6 +103,9 @@ pub struct ReportOptions {
     pub thumbnail_px: u32,
     /// Replace an output folder that is not a report (`report --force`).
     pub force: bool,
+    /// Write no batch index (`report --out D` without `--index`: nothing
+    /// outside D).
+    pub no_index: bool,
 }
 
 impl Default for ReportOptions {
@@ -109,6 +117,7 @@ impl Default for ReportOptions {
             overview_lights: 4,
             thumbnail_px: 96,
             force: false,
+            no_index: false,
         }
     }
 }
@@ -136,8 +145,9 @@ pub struct ReportOutcome {
     pub dir: PathBuf,
     /// `dir/index.html`.
     pub index_html: PathBuf,
-    /// The batch index page (`index.html` in the index folder).
-    pub batch_index: PathBuf,
+    /// The batch index page (`index.html` in the index folder); `None`
+    /// with [`ReportOptions::no_index`].
+    pub batch_index: Option<PathBuf>,
     pub part_id: String,
     pub verdict: String,
     pub defect_count: usize,
@@ -301,7 +311,7 @@ pub fn write_report(
         .split('/')
         .count()
         == 2;
-    let batch_link = index_is_parent.then_some("../index.html");
+    let batch_link = (index_is_parent && !opts.no_index).then_some("../index.html");
     let mut tmp = crate::fsutil::TempDir::beside(&dir).map_err(|e| io_err(&dir, e))?;
     let mut warnings =
         html::build_report(&folder, tmp.path(), batch_link, opts, now, &mut timings)?;
@@ -319,11 +329,15 @@ pub fn write_report(
         defect_count: folder.defect_count,
         report: index::relative_link(&index_dir, &dir.join("index.html")),
     };
-    let batch_index = match index::update_index(&index_dir, &entry) {
-        Ok(p) => p,
-        Err(e) => {
-            warnings.push(format!("batch index not updated: {e}"));
-            index_dir.join("index.html")
+    let batch_index = if opts.no_index {
+        None
+    } else {
+        match index::update_index(&index_dir, &entry) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                warnings.push(format!("batch index not updated: {e}"));
+                Some(index_dir.join("index.html"))
+            }
         }
     };
     timings.index_s = t_index.elapsed().as_secs_f64();
@@ -348,6 +362,8 @@ pub fn run_cli(args: &ReportArgs) -> Result<ReportOutcome, ReportError> {
         args.out.as_deref(),
         &ReportOptions {
             force: args.force,
+            index_dir: args.index.clone(),
+            no_index: args.out.is_some() && args.index.is_none(),
             ..ReportOptions::default()
         },
     )?;
@@ -362,7 +378,9 @@ pub fn run_cli(args: &ReportArgs) -> Result<ReportOutcome, ReportError> {
     for w in &r.warnings {
         println!("  note: {w}");
     }
-    println!("  index: {}", r.batch_index.display());
+    if let Some(i) = &r.batch_index {
+        println!("  index: {}", i.display());
+    }
     Ok(r)
 }
 

@@ -923,7 +923,11 @@ fn station_key(app: &mut App, k: KeyEvent, ctrl: bool) -> Vec<Command> {
                     format!(
                         "{} passed against golden version {}, the model is now {}",
                         r.outcome.part_id,
-                        if judged.is_empty() { "unknown" } else { short(&judged) },
+                        if judged.is_empty() {
+                            "unknown"
+                        } else {
+                            short(&judged)
+                        },
                         current.as_deref().map(short).unwrap_or("unknown")
                     ),
                 )
@@ -1872,7 +1876,10 @@ pub(crate) mod tests {
     #[test]
     fn f_keys_cycle_profile_and_defect_and_switch_screens() {
         let mut app = ready_app();
-        assert!(update(&mut app, key(KeyCode::F(2))).is_empty(), "F2 opens the list");
+        assert!(
+            update(&mut app, key(KeyCode::F(2))).is_empty(),
+            "F2 opens the list"
+        );
         assert_eq!(app.profile_pick, Some(0));
         update(&mut app, key(KeyCode::Down));
         let cmds = update(&mut app, key(KeyCode::Enter));
@@ -1968,7 +1975,10 @@ pub(crate) mod tests {
             Event::Job(JobMsg::InspectionDone(Box::new(outcome(false)))),
         );
         let cmds = update(&mut app, key(KeyCode::F(7)));
-        assert!(cmds.is_empty(), "nothing added without confirmation: {cmds:?}");
+        assert!(
+            cmds.is_empty(),
+            "nothing added without confirmation: {cmds:?}"
+        );
         let Phase::Result(r) = &app.phase else {
             panic!("result screen")
         };
@@ -2070,7 +2080,10 @@ pub(crate) mod tests {
         update(&mut app, Event::Job(JobMsg::Reopened(Box::new(o))));
         assert_eq!(app.screen, Screen::Station);
         assert!(matches!(app.phase, Phase::Result(_)));
-        assert_eq!(app.run.count, 0, "a reopened result is not a new inspection");
+        assert_eq!(
+            app.run.count, 0,
+            "a reopened result is not a new inspection"
+        );
     }
 
     #[test]

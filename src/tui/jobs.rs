@@ -209,10 +209,7 @@ impl Jobs {
                         }
                         JobMsg::Reopened(Box::new(o))
                     }
-                    Err(e) => JobMsg::Note(
-                        Level::Error,
-                        format!("cannot reopen {part_id}: {e}"),
-                    ),
+                    Err(e) => JobMsg::Note(Level::Error, format!("cannot reopen {part_id}: {e}")),
                 };
                 let _ = tx.send(msg);
             }),
@@ -762,7 +759,12 @@ pub fn outcome_from_dir(dir: &Path) -> Result<Outcome, String> {
             theta_deg: f(&r, 11),
             phi_deg: f(&r, 12),
             response: grid,
-            bbox: (f(&r, 1) as u32, f(&r, 2) as u32, f(&r, 3) as u32, f(&r, 4) as u32),
+            bbox: (
+                f(&r, 1) as u32,
+                f(&r, 2) as u32,
+                f(&r, 3) as u32,
+                f(&r, 4) as u32,
+            ),
             centroid: (f(&r, 7), f(&r, 8)),
         });
     }

@@ -129,7 +129,11 @@ fn draw_confirm(f: &mut Frame, o: &Outcome, c: &super::app::ConfirmAdd, area: Re
     let warn = Style::new().fg(Color::Yellow).add_modifier(Modifier::BOLD);
     let lines = vec![
         Line::from(Span::styled(
-            format!(" Add {} ({}) to the golden model?", clip(&o.part_id, 24), c.verdict),
+            format!(
+                " Add {} ({}) to the golden model?",
+                clip(&o.part_id, 24),
+                c.verdict
+            ),
             warn,
         )),
         Line::raw(" It would become the standard: its defects pass from then on."),
