@@ -324,6 +324,34 @@ fn report_loads_without_errors_and_the_viewer_relights_with_the_shared_weights()
     println!("screenshot: {}", shot.display());
 }
 
+/// The report's first screen at 1400 × 900 holds the defects table (issue
+/// 16, item 4): verdict, the part overview and the table, details below.
+#[test]
+fn the_defects_table_starts_on_the_first_screen() {
+    let Some(bin) = chromium() else { return };
+    let f = fixture();
+    let url = format!("{}#layout", file_url(&f.report.join("index.html")));
+    let (dom, log) = run_chromium(
+        &bin,
+        &[
+            "--virtual-time-budget=5000".into(),
+            "--window-size=1400,900".into(),
+            "--dump-dom".into(),
+        ],
+        &url,
+    );
+    let text = pre_text(&dom, "layout")
+        .unwrap_or_else(|| panic!("no #layout in the dumped DOM; log:\n{log:.2000}"));
+    let v: serde_json::Value = serde_json::from_str(&text).expect("layout JSON");
+    assert_eq!(v["width"].as_f64(), Some(1400.0), "{v}");
+    let top = v["defects_top"].as_f64().expect("a defects table");
+    assert!(top < 900.0, "the defects table starts at {top} px: below the first screen");
+    // Rules are in words, with units.
+    let page = std::fs::read_to_string(f.report.join("index.html")).expect("page");
+    assert!(page.contains("found, none allowed") || page.contains("allowed"), "rules in words");
+    assert!(page.contains("position x, y (mm)") && page.contains("score × threshold"));
+}
+
 #[test]
 fn batch_index_loads_without_errors() {
     let Some(bin) = chromium() else { return };

@@ -1170,15 +1170,17 @@ fn glyph(c: char) -> [u8; 5] {
         '-' => [0, 0, 7, 0, 0],
         '+' => [0, 2, 7, 2, 0],
         'e' => [0, 7, 7, 4, 7],
+        'z' => [0, 7, 1, 2, 7],
         _ => [0; 5],
     }
 }
 
-fn text_width(s: &str, scale: u32) -> i64 {
+pub(crate) fn text_width(s: &str, scale: u32) -> i64 {
     (s.chars().count() as i64 * 4 - 1).max(0) * i64::from(scale)
 }
 
-fn draw_text(img: &mut RgbaImage, s: &str, x: i64, y: i64, scale: u32, c: Rgba<u8>) {
+/// Digits, `.`, `-`, `+`, `e`, `z` in a 3×5 pixel font, `scale`× enlarged.
+pub(crate) fn draw_text(img: &mut RgbaImage, s: &str, x: i64, y: i64, scale: u32, c: Rgba<u8>) {
     let (w, h) = (i64::from(img.width()), i64::from(img.height()));
     let sc = i64::from(scale.max(1));
     for (k, ch) in s.chars().enumerate() {

@@ -316,11 +316,10 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
                 .iter()
                 .filter(|r| r.get("passed").and_then(Value::as_bool) == Some(false))
                 .map(|r| {
-                    format!(
-                        "{} ({} &gt; {})",
-                        esc(r.get("rule").and_then(Value::as_str).unwrap_or("?")),
-                        r.get("value").map(json_text).unwrap_or_default(),
-                        r.get("limit").map(json_text).unwrap_or_default()
+                    rule_in_words(
+                        r.get("rule").and_then(Value::as_str).unwrap_or("?"),
+                        r.get("value").and_then(Value::as_f64).unwrap_or(f64::NAN),
+                        r.get("limit").and_then(Value::as_f64).unwrap_or(f64::NAN),
                     )
                 })
                 .collect()
@@ -348,10 +347,10 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
         } else if failed.is_empty() {
             String::new()
         } else {
-            format!(" — failed rules: {}", failed.join(", "))
+            format!(" — {}", failed.join("; "))
         }
     );
-    o.push_str("<nav><a href=\"#inspection\">Inspection</a> <a href=\"#rules\">Verdict rules</a> <a href=\"#defects\">Defects</a> <a href=\"#viewer\">Relighting</a> <a href=\"#overview\">Views</a> <a href=\"#scores\">Scores</a> <a href=\"#files\">Files</a>");
+    o.push_str("<nav><a href=\"#defects\">Defects</a> <a href=\"#viewer\">Relighting</a> <a href=\"#overview\">Views</a> <a href=\"#inspection\">Inspection</a> <a href=\"#rules\">Verdict rules</a> <a href=\"#scores\">Scores</a> <a href=\"#files\">Files</a>");
     if let Some(link) = batch_link {
         let _ = write!(
             o,
@@ -369,9 +368,15 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
         o.push_str("</ul></section>");
     }
 
+    // First screen: the defects (table beside the part overview), then
+    // the viewer and views; the facts and rules below, folded.
+    defects_section(&mut o, folder, views, viewer.is_some());
+    viewer_section(&mut o, folder, viewer);
+    overview_section(&mut o, views);
+
     // Inspection facts.
     o.push_str(
-        "<section id=\"inspection\"><h2>Inspection</h2><div class=\"cols\"><table class=\"kv\">",
+        "<section id=\"inspection\"><details><summary><h2>Inspection</h2> <span class=\"muted\">part, profile, golden model and version, registration</span></summary><div class=\"cols\"><table class=\"kv\">",
     );
     row(&mut o, "part id", &esc(&part));
     row(
@@ -414,6 +419,17 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
         &mut o,
         "golden model",
         &esc(folder.summary_str("/golden/path")),
+    );
+    row(
+        &mut o,
+        "golden version",
+        &format!(
+            "{} <span class=\"muted\">({} audit log entries; the model's content hash)</span>",
+            esc(folder.summary_str("/golden/version")),
+            s.pointer("/golden/audit_entries")
+                .map(json_text)
+                .unwrap_or_else(|| "0".into())
+        ),
     );
     row(
         &mut o,
@@ -487,18 +503,23 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
             row(&mut o, "note", &esc(note));
         }
     }
-    o.push_str("</table></div></section>");
+    o.push_str("</table></div></details></section>");
 
     // Verdict rules and thresholds.
-    o.push_str("<section id=\"rules\"><h2>Verdict rules</h2><p>The part passes when every rule passes. Values come from this inspection, limits from the profile.</p><table class=\"grid\"><thead><tr><th>rule</th><th>limit</th><th>value</th><th>outcome</th></tr></thead><tbody>");
+    o.push_str("<section id=\"rules\"><details><summary><h2>Verdict rules</h2> <span class=\"muted\">every rule with its limit, the thresholds, the classification</span></summary><p>The part passes when every rule passes. Values come from this inspection, limits from the profile.</p><table class=\"grid\"><thead><tr><th>rule</th><th>in words</th><th>limit</th><th>value</th><th>outcome</th></tr></thead><tbody>");
     if let Some(rules) = s.get("rules").and_then(Value::as_array) {
         for r in rules {
             let passed = r.get("passed").and_then(Value::as_bool).unwrap_or(false);
             let _ = write!(
                 o,
-                "<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                "<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
                 if passed { "ok" } else { "failed" },
                 esc(r.get("rule").and_then(Value::as_str).unwrap_or("?")),
+                rule_in_words(
+                    r.get("rule").and_then(Value::as_str).unwrap_or("?"),
+                    r.get("value").and_then(Value::as_f64).unwrap_or(f64::NAN),
+                    r.get("limit").and_then(Value::as_f64).unwrap_or(f64::NAN),
+                ),
                 r.get("limit").map(json_text).unwrap_or_default(),
                 r.get("value").map(json_text).unwrap_or_default(),
                 if passed { "pass" } else { "FAIL" }
@@ -521,11 +542,7 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
             row(&mut o, k, &json_text(v));
         }
     }
-    o.push_str("</table></details></section>");
-
-    defects_section(&mut o, folder, views, viewer.is_some());
-    viewer_section(&mut o, folder, viewer);
-    overview_section(&mut o, folder, views);
+    o.push_str("</table></details></details></section>");
 
     // Scores.
     o.push_str("<section id=\"scores\"><h2>Scores</h2><div class=\"cols\">");
@@ -592,20 +609,75 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
     if viewer.is_some() {
         o.push_str("<script src=\"viewer-data.js\"></script>");
     }
-    o.push_str("<pre id=\"report-errors\" hidden></pre><script src=\"viewer.js\"></script></body></html>\n");
+    o.push_str("<pre id=\"report-errors\" hidden></pre><pre id=\"layout\" hidden></pre><script src=\"viewer.js\"></script></body></html>\n");
     o
+}
+
+/// A verdict rule as a sentence (escaped HTML): what was found against
+/// what is allowed.
+fn rule_in_words(rule: &str, value: f64, limit: f64) -> String {
+    let n = |v: f64| fmt_num(v);
+    let count = |v: f64| format!("{}", v.round() as i64);
+    let text = match rule {
+        "max_defect_count" => format!(
+            "{} defect{} found, {} allowed",
+            count(value),
+            if value.round() == 1.0 { "" } else { "s" },
+            if limit <= 0.0 {
+                "none".to_string()
+            } else {
+                format!("at most {}", count(limit))
+            }
+        ),
+        "max_defect_area_mm2" => format!(
+            "defect area {} mm² in all, {} allowed",
+            n(value),
+            if limit <= 0.0 {
+                "none".to_string()
+            } else {
+                format!("at most {} mm²", n(limit))
+            }
+        ),
+        "max_invalid_fraction" => format!(
+            "{} % of the part could not be inspected, at most {} % allowed",
+            n(100.0 * value),
+            n(100.0 * limit)
+        ),
+        r => match r.strip_prefix("max_count_per_class.") {
+            Some(class) => format!(
+                "{} {class} defect{}, at most {} allowed",
+                count(value),
+                if value.round() == 1.0 { "" } else { "s" },
+                count(limit)
+            ),
+            None => format!("{r}: {} against the limit {}", n(value), n(limit)),
+        },
+    };
+    esc(&text)
 }
 
 fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_viewer: bool) {
     let _ = write!(
         o,
-        "<section id=\"defects\"><h2>Defects ({})</h2>",
+        "<section id=\"defects\"><h2>Defects ({})</h2><div class=\"cols first\">",
         folder.defects.len()
     );
+    // The whole part beside the table: outlines and numbers.
+    if let Some(a) = &views.anomaly {
+        let _ = write!(
+            o,
+            "<figure class=\"anomaly\">{}<figcaption>The whole part: anomaly score, golden frame (0 → {}); cyan: defect outlines and numbers</figcaption></figure>",
+            img(a, "anomaly score map with the defects outlined and numbered", "view"),
+            fmt_num(views::anomaly_color_max(folder))
+        );
+    }
+    o.push_str("<div class=\"defect-list\">");
     if folder.defects.is_empty() {
         o.push_str("<p>No defects found.</p>");
     } else {
-        o.push_str("<table class=\"grid defects\"><thead><tr><th>id</th><th>class</th><th>area (mm²)</th><th>peak score</th><th>mean score</th><th>centroid (px)</th><th>most revealing light</th><th>golden</th><th>sample</th><th>score</th></tr></thead><tbody>");
+        let mm = folder.summary.pointer("/golden/mm_per_px").and_then(Value::as_f64).unwrap_or(0.0);
+        let high = folder.threshold_high;
+        o.push_str("<table class=\"grid defects\"><thead><tr><th>#</th><th>class</th><th>position x, y (mm)</th><th>size (mm)</th><th>area (mm²)</th><th title=\"peak anomaly score over the threshold that seeds a defect\">score × threshold</th><th>shows best at light θ, φ</th><th>golden</th><th>sample</th><th>score</th></tr></thead><tbody>");
         for d in &folder.defects {
             let t = views.thumbs_of(d.id);
             let cell = |p: Option<&String>, alt: &str| match p {
@@ -625,13 +697,29 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
             };
             let _ = write!(
                 o,
-                "<tr id=\"defect-{id}\"><td><a href=\"#detail-{id}\">{id}</a></td><td class=\"class\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}, {}</td><td>{light_html}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                "<tr id=\"defect-{id}\"><td><a href=\"#detail-{id}\">{id}</a></td><td class=\"class\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{light_html}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
                 esc(&d.class),
+                if mm > 0.0 {
+                    format!("{:.1}, {:.1}", d.centroid_x * mm, d.centroid_y * mm)
+                } else {
+                    format!("{}, {} px", fmt_num(d.centroid_x), fmt_num(d.centroid_y))
+                },
+                if mm > 0.0 {
+                    format!("{:.1} × {:.1}", f64::from(d.width) * mm, f64::from(d.height) * mm)
+                } else {
+                    format!("{} × {} px", d.width, d.height)
+                },
                 fmt_exact(d.area_mm2),
-                fmt_num(d.peak_score),
-                fmt_num(d.mean_score),
-                fmt_num(d.centroid_x),
-                fmt_num(d.centroid_y),
+                if high > 0.0 {
+                    format!(
+                        "<b>{:.1}×</b> <span class=\"muted\">(z {} / {})</span>",
+                        d.peak_score / high,
+                        fmt_num(d.peak_score),
+                        fmt_num(high)
+                    )
+                } else {
+                    format!("z {}", fmt_num(d.peak_score))
+                },
                 cell(
                     t.and_then(|t| t.golden.as_ref()),
                     &format!("golden, defect {}", d.id)
@@ -651,10 +739,12 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
         let vmax = views::anomaly_color_max(folder);
         let _ = write!(
             o,
-            "<p class=\"muted\">Thumbnails: golden and sample (sample warped into the golden frame) under the defect's most revealing light, and the anomaly score (0 → {}, cyan: defect outline), same crop.</p>",
+            "<p class=\"muted\">Position: centroid, size: bounding box, in the golden frame. Score × threshold: the peak anomaly score over `threshold_high` ({}). Thumbnails: golden and sample (sample warped into the golden frame) under the defect's most revealing light, and the anomaly score (0 → {}, cyan: defect outline), same crop.</p>",
+            fmt_num(folder.threshold_high),
             fmt_num(vmax)
         );
     }
+    o.push_str("</div></div>");
     // Per defect: features and angular response.
     let features: Vec<Value> = folder
         .summary
@@ -731,16 +821,8 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
     o.push_str("</section>");
 }
 
-fn overview_section(o: &mut String, folder: &CompareFolder, views: &Views) {
+fn overview_section(o: &mut String, views: &Views) {
     o.push_str("<section id=\"overview\"><h2>Views</h2>");
-    if let Some(a) = &views.anomaly {
-        let _ = write!(
-            o,
-            "<figure class=\"anomaly\">{}<figcaption>Anomaly score, golden frame (0 → {}; cyan: defect outlines)</figcaption></figure>",
-            img(a, "anomaly score map", "view"),
-            fmt_num(views::anomaly_color_max(folder))
-        );
-    }
     if views.overview.is_empty() {
         o.push_str("<p class=\"muted\">No rendered views (see the notes above).</p>");
     } else {
@@ -759,7 +841,7 @@ fn overview_section(o: &mut String, folder: &CompareFolder, views: &Views) {
         }
         let _ = write!(
             o,
-            "</tbody></table><p class=\"muted\">Difference: sample (warped into the golden frame, divided by its gain) minus golden, exposed linear, scaled to its 99th percentile; red brighter, blue darker. Rendered by: {}.</p>",
+            "</tbody></table><p class=\"muted\">Difference: sample (warped into the golden frame, divided by its gain) minus golden over the golden parts' spread under the same light, in z, at ±threshold_high in every row (where the model has no spread: exposed linear, scaled to its 99th percentile); red brighter, blue darker. Golden and sample of a row share one automatic exposure. Rendered by: {}.</p>",
             esc(views.renderer.as_deref().unwrap_or("?"))
         );
     }

@@ -203,6 +203,22 @@
   // Page wiring
   // ---------------------------------------------------------------------
 
+  // Layout probe (#layout): where the first screen's parts sit, for the
+  // browser test (the defects table must start on the first screen).
+  if (location.hash.indexOf('layout') >= 0) {
+    window.addEventListener('load', function () {
+      var el = document.getElementById('layout');
+      var t = document.querySelector('table.defects') || document.getElementById('defects');
+      if (!el) return;
+      el.textContent = JSON.stringify({
+        width: window.innerWidth,
+        height: window.innerHeight,
+        defects_top: t ? t.getBoundingClientRect().top + window.scrollY : null
+      });
+      el.hidden = false;
+    });
+  }
+
   var D = window.ABTF_VIEWER_DATA;
   var status = document.getElementById('viewer-status');
   var selftestEl = document.getElementById('selftest');

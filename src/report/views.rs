@@ -154,10 +154,32 @@ pub fn write_views(
     };
     let (w, h) = (folder.anomaly.width, folder.anomaly.height);
     let zoom = zoom_for(w.max(h), 384);
+    // The whole part: outlines, and each defect's number beside its box.
+    let mut overview = image::DynamicImage::ImageRgb8(anomaly_image(folder, None, zoom)).to_rgba8();
+    for d in &folder.defects {
+        let label = d.id.to_string();
+        let scale = 3;
+        let tw = crate::render::views::text_width(&label, scale);
+        let (x, y) = (i64::from(d.x * zoom), i64::from(d.y * zoom) - 19);
+        let y = if y < 0 { i64::from((d.y + d.height) * zoom) + 2 } else { y };
+        for yy in y.max(0)..(y + 18).min(i64::from(overview.height())) {
+            for xx in x.max(0)..(x + tw + 4).min(i64::from(overview.width())) {
+                overview.put_pixel(xx as u32, yy as u32, image::Rgba([0, 0, 0, 255]));
+            }
+        }
+        crate::render::views::draw_text(
+            &mut overview,
+            &label,
+            x + 2,
+            y + 2,
+            scale,
+            image::Rgba([0, 229, 255, 255]),
+        );
+    }
     views.anomaly = Some(save_png(
         dir,
         "img/anomaly.png",
-        image::DynamicImage::ImageRgb8(anomaly_image(folder, None, zoom)),
+        image::DynamicImage::ImageRgb8(image::DynamicImage::ImageRgba8(overview).to_rgb8()),
     )?);
     for d in &folder.defects {
         let crop = crop_box(d, w, h);
