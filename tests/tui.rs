@@ -183,6 +183,17 @@ fn result_fail_with_views_and_response() {
     insta::assert_snapshot!(screen(&a, 80, 24).backend());
 }
 
+/// A big terminal: the three views grow (at least 44 × 44 pixels at
+/// 140 × 45), the list and the response grid with its axes sit below.
+#[test]
+fn result_fail_at_140x45() {
+    let mut a = with_result(false);
+    a.size = (140, 45);
+    let (w, _) = abtf_inspect::tui::app::view_px(a.size);
+    assert!(w >= 44, "views {w} px at 140×45");
+    insta::assert_snapshot!(screen(&a, 140, 45).backend());
+}
+
 #[test]
 fn result_pass_with_report() {
     let mut a = with_result(true);
@@ -415,7 +426,7 @@ fn end_to_end_in_tmux() {
     tmux.wait_for("Defect on virtual part scratch", long);
     tmux.send(&["-l", "E2E-1"]);
     tmux.send(&["Enter"]);
-    let screen = tmux.wait_for("F A I L", long);
+    let screen = tmux.wait_for("✘ FAIL", long);
     assert!(screen.contains("part E2E-1"), "{screen}");
     assert!(
         screen.contains("scratch"),
@@ -438,7 +449,7 @@ fn end_to_end_in_tmux() {
     tmux.wait_for("Defect on virtual part none", long);
     tmux.send(&["-l", "E2E-2"]);
     tmux.send(&["Enter"]);
-    let screen = tmux.wait_for("P A S S", long);
+    let screen = tmux.wait_for("✔ PASS", long);
     assert!(
         screen.contains("run: 2 parts · 1 pass · 1 fail"),
         "{screen}"

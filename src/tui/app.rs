@@ -538,17 +538,14 @@ pub enum Command {
 }
 
 /// Size in pixels of each of the three views for a terminal of `size`
-/// (the layout of [`super::ui`]: three side by side right of the defect
-/// list, one text row each for the label; half blocks make a cell two
-/// pixels tall, so square pixels need width = 2 × rows).
+/// (the layout of [`super::ui`]: three side by side across the width under
+/// the verdict, the defect list below; half blocks make a cell two pixels
+/// tall, so square pixels need width = 2 × rows). The help bar takes a
+/// second row below 116 columns.
 pub fn view_px(size: (u16, u16)) -> (u32, u32) {
     let (cols, rows) = size;
-    let right = cols.saturating_sub(super::ui::LEFT_COLS + 2) as u32;
-    let w = (right.saturating_sub(2) / 3).max(4);
-    // Body rows below the banner, at most half of them for the views.
-    let body = rows.saturating_sub(super::ui::CHROME_ROWS + super::ui::BANNER_ROWS) as u32;
-    let h_rows = (body / 2).saturating_sub(1).max(2);
-    let side = w.min(2 * h_rows);
+    let chrome = super::ui::CHROME_ROWS + u16::from(cols < 116);
+    let side = u32::from(super::ui::view_side(cols, rows.saturating_sub(chrome)));
     (side, side)
 }
 
@@ -2089,11 +2086,10 @@ pub(crate) mod tests {
     #[test]
     fn view_size_fits_80x24_and_grows() {
         let (w, h) = view_px((80, 24));
-        assert!(w >= 8 && w == h, "80×24 views {w}×{h}");
-        assert!(
-            3 * w + 2 + super::super::ui::LEFT_COLS as u32 + 2 <= 80,
-            "views fit in 80 cols"
-        );
+        assert!(w >= 24 && w == h, "80×24 views {w}×{h}");
+        assert!(3 * w + 2 <= 80, "views fit in 80 cols");
+        let (w1, _) = view_px((140, 45));
+        assert!(w1 >= 44, "140×45 views {w1}");
         let (w2, _) = view_px((200, 60));
         assert!(w2 > w, "bigger terminal, bigger views: {w2} vs {w}");
         let (w3, _) = view_px((10, 5));

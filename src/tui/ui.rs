@@ -22,8 +22,31 @@ use ratatui::widgets::{Gauge, Paragraph, Widget, Wrap};
 pub const LEFT_COLS: u16 = 36;
 /// Rows outside the body: title, three settings, a rule, status, help.
 pub const CHROME_ROWS: u16 = 7;
-/// Rows of the PASS/FAIL banner.
+/// Rows of the PASS/FAIL banner (one where the terminal is short).
 pub const BANNER_ROWS: u16 = 3;
+/// Rows kept under the views for the defect list, at least.
+pub const LIST_MIN_ROWS: u16 = 2;
+/// Width of the defect list under the views when the response grid sits
+/// beside it.
+pub const LIST_COLS: u16 = 46;
+
+/// Rows of the verdict banner in a result body `body_rows` tall: three, or
+/// one on a short terminal (80×24), so the views keep their room.
+pub fn banner_rows_for(body_rows: u16) -> u16 {
+    if body_rows < 24 { 1 } else { BANNER_ROWS }
+}
+
+/// Side in view pixels (half blocks: a cell is 1 × 2) of each of the three
+/// views in a result body of `cols` × `rows` cells: the three views side
+/// by side across the whole width, as tall as the rows under the banner
+/// allow with a label row above and [`LIST_MIN_ROWS`] below.
+pub fn view_side(cols: u16, rows: u16) -> u16 {
+    let w = cols.saturating_sub(4) / 3;
+    let h_rows = rows
+        .saturating_sub(banner_rows_for(rows) + 1 + LIST_MIN_ROWS)
+        .max(2);
+    w.min(2 * h_rows).max(4)
+}
 
 const PASS_BG: Color = Color::Rgb(0, 135, 0);
 const FAIL_BG: Color = Color::Rgb(190, 0, 0);
@@ -395,21 +418,67 @@ fn verdict_banner(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'stati
 }
 
 fn draw_result(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
+    let bh = banner_rows_for(area.height);
     let [banner, rest] =
-        Layout::vertical([Constraint::Length(BANNER_ROWS), Constraint::Min(0)]).areas(area);
-    f.render_widget(verdict_banner(&r.outcome, r.report.as_ref()), banner);
-    let [left, _, right] = Layout::horizontal([
-        Constraint::Length(LEFT_COLS),
-        Constraint::Length(2),
-        Constraint::Min(0),
-    ])
-    .areas(rest);
-    draw_defects(f, r, left);
-    draw_views(f, r, right, gfx);
+        Layout::vertical([Constraint::Length(bh), Constraint::Min(0)]).areas(area);
+    if bh >= BANNER_ROWS {
+        f.render_widget(verdict_banner(&r.outcome, r.report.as_ref()), banner);
+    } else {
+        f.render_widget(verdict_line(&r.outcome, r.report.as_ref()), banner);
+    }
+    // The views across the whole width, the list (and the response grid
+    // where there is room) below.
+    let side = view_side(area.width, area.height);
+    let view_rows = side.div_ceil(2).min(rest.height.saturating_sub(1));
+    let [views, bottom] =
+        Layout::vertical([Constraint::Length(view_rows + 1), Constraint::Min(0)]).areas(rest);
+    draw_views(f, r, views, side, gfx);
+    if bottom.width >= LIST_COLS + 24 && bottom.height >= 4 {
+        let [list, _, grid] = Layout::horizontal([
+            Constraint::Length(LIST_COLS),
+            Constraint::Length(2),
+            Constraint::Min(0),
+        ])
+        .areas(bottom);
+        draw_defects(f, r, list);
+        draw_response(f, r, grid);
+    } else {
+        draw_defects(f, r, bottom);
+    }
+}
+
+/// The verdict in one line (short terminals).
+fn verdict_line(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'static> {
+    let (word, bg) = if o.pass {
+        ("✔ PASS", PASS_BG)
+    } else {
+        ("✘ FAIL", FAIL_BG)
+    };
+    let report = match report {
+        None => "F6 report".to_string(),
+        Some(ReportState::Writing) => "writing the report…".to_string(),
+        Some(ReportState::Done(_)) => "report written (F6)".to_string(),
+        Some(ReportState::Failed(_)) => "report failed; F6 retries".to_string(),
+    };
+    Paragraph::new(Line::from(vec![
+        Span::styled(format!(" {word} "), Style::new().add_modifier(Modifier::BOLD)),
+        Span::raw(format!(
+            " part {} · {} defect{} · {:.1} s · {report}",
+            o.part_id,
+            o.defects.len(),
+            if o.defects.len() == 1 { "" } else { "s" },
+            o.seconds
+        )),
+    ]))
+    .style(Style::new().bg(bg).fg(Color::White))
 }
 
 fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
     let o = &r.outcome;
+    if area.height <= 3 {
+        draw_defects_compact(f, r, area);
+        return;
+    }
     let mut lines = vec![Line::from(Span::styled(
         format!(" Defects ({})", o.defects.len()),
         Style::new().add_modifier(Modifier::BOLD | Modifier::UNDERLINED),
@@ -489,21 +558,73 @@ fn draw_defects(f: &mut Frame, r: &ResultState, area: Rect) {
     f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }), area);
 }
 
-fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
+/// The selected defect in two lines (short terminals): ↑↓ steps through
+/// the list.
+fn draw_defects_compact(f: &mut Frame, r: &ResultState, area: Rect) {
+    let o = &r.outcome;
+    let mut lines = Vec::new();
+    match o.defects.get(r.selected) {
+        None => lines.push(Line::raw(" Defects: none found")),
+        Some(d) => {
+            let times = if o.threshold > 0.0 {
+                format!(" ({:.1}× limit)", d.peak_score as f64 / o.threshold)
+            } else {
+                String::new()
+            };
+            lines.push(Line::from(vec![
+                Span::styled(
+                    format!(" Defect {} of {} (↑↓) ", r.selected + 1, o.defects.len()),
+                    Style::new().add_modifier(Modifier::BOLD),
+                ),
+                Span::raw(format!(
+                    "#{} {} {:.2} mm², z {:.1}{times}, shows at θ{:.0} φ{:.0}",
+                    d.id, d.class, d.area_mm2, d.peak_score, d.theta_deg, d.phi_deg
+                )),
+            ]));
+            let (cx, cy) = d.centroid;
+            let at = if o.mm_per_px > 0.0 {
+                format!(
+                    " at x {:.1} y {:.1} mm, {:.1}×{:.1} mm",
+                    cx * o.mm_per_px,
+                    cy * o.mm_per_px,
+                    d.bbox.2 as f64 * o.mm_per_px,
+                    d.bbox.3 as f64 * o.mm_per_px
+                )
+            } else {
+                format!(" at x {cx:.0} y {cy:.0} px")
+            };
+            let (t, p) = r.light;
+            let light = match (o.thetas.get(t), o.phis.get(p)) {
+                (Some(th), Some(ph)) => format!(" · light θ {th:.1}° φ {ph:.1}°"),
+                _ => String::new(),
+            };
+            let zoom = if !r.whole_part { " · zoom (Tab: whole part)" } else { "" };
+            lines.push(Line::from(Span::styled(
+                format!("{at}{light}{zoom}"),
+                Style::new().fg(Color::Cyan),
+            )));
+        }
+    }
+    match &r.report {
+        Some(ReportState::Failed(e)) => lines.push(Line::from(Span::styled(
+            format!(" report: {e}"),
+            Style::new().fg(Color::Red),
+        ))),
+        Some(ReportState::Done(p)) if o.defects.is_empty() => lines.push(Line::from(
+            Span::styled(format!(" report: {}", p.display()), Style::new().fg(Color::DarkGray)),
+        )),
+        _ => {}
+    }
+    f.render_widget(Paragraph::new(lines), area);
+}
+
+fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, side: u16, gfx: &mut Graphics) {
     if area.width < 6 || area.height < 3 {
         return;
     }
-    let (side, _) = super::app::view_px((
-        area.width + LEFT_COLS + 2,
-        area.height + CHROME_ROWS + BANNER_ROWS,
-    ));
-    let view_rows = (side as u16).div_ceil(2).min(area.height.saturating_sub(1));
-    let [labels, images, rest] = Layout::vertical([
-        Constraint::Length(1),
-        Constraint::Length(view_rows),
-        Constraint::Min(0),
-    ])
-    .areas(area);
+    let view_rows = side.div_ceil(2).min(area.height.saturating_sub(1));
+    let [labels, images] =
+        Layout::vertical([Constraint::Length(1), Constraint::Length(view_rows)]).areas(area);
     let cols = Layout::horizontal([
         Constraint::Length(side as u16),
         Constraint::Length(1),
@@ -522,9 +643,17 @@ fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
         Constraint::Min(0),
     ])
     .split(labels);
-    for (i, name) in ["golden", "sample", "difference"].iter().enumerate() {
+    let names = [
+        "golden".to_string(),
+        "sample".to_string(),
+        match r.outcome.threshold {
+            t if t > 0.0 => format!("difference ±{t:.0} z"),
+            _ => "difference".to_string(),
+        },
+    ];
+    for (i, name) in names.iter().enumerate() {
         f.render_widget(
-            Paragraph::new(*name).style(Style::new().fg(Color::DarkGray)),
+            Paragraph::new(name.clone()).style(Style::new().fg(Color::DarkGray)),
             lcols[2 * i],
         );
     }
@@ -542,30 +671,66 @@ fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
         }
         (None, None) => f.render_widget(Paragraph::new("rendering…"), images),
     }
-    if rest.height >= 2 {
-        let [label, grid] =
-            Layout::vertical([Constraint::Length(1), Constraint::Min(1)]).areas(rest);
-        match r.outcome.defects.get(r.selected) {
-            Some(d) => {
-                f.render_widget(
-                    Paragraph::new(format!("#{} response θ↓ × φ→ (× = light)", d.id))
-                        .style(Style::new().fg(Color::DarkGray)),
-                    label,
-                );
-                f.render_widget(
-                    HeatGrid {
-                        values: &d.response,
-                        cursor: r.light,
-                    },
-                    grid,
-                );
-            }
-            None => f.render_widget(
-                Paragraph::new("←→ φ, PgUp/PgDn θ change the light")
-                    .style(Style::new().fg(Color::DarkGray)),
+
+}
+
+/// The selected defect's angular response (θ down, φ across) with its axes.
+fn draw_response(f: &mut Frame, r: &ResultState, area: Rect) {
+    if area.height < 2 {
+        return;
+    }
+    let o = &r.outcome;
+    let [label, axis, grid] = Layout::vertical([
+        Constraint::Length(1),
+        Constraint::Length(1),
+        Constraint::Min(1),
+    ])
+    .areas(area);
+    let dim = Style::new().fg(Color::DarkGray);
+    match o.defects.get(r.selected) {
+        Some(d) => {
+            let max = d
+                .response
+                .iter()
+                .flatten()
+                .copied()
+                .filter(|v| v.is_finite())
+                .fold(0f32, f32::max);
+            f.render_widget(
+                Paragraph::new(format!(
+                    "#{} mean |z| per light: black 0 → white {max:.1} (× = light)",
+                    d.id
+                ))
+                .style(dim),
                 label,
-            ),
+            );
+            let (t0, t1) = (
+                o.thetas.first().copied().unwrap_or(0.0),
+                o.thetas.last().copied().unwrap_or(0.0),
+            );
+            let (p0, p1) = (
+                o.phis.first().copied().unwrap_or(0.0),
+                o.phis.last().copied().unwrap_or(0.0),
+            );
+            f.render_widget(
+                Paragraph::new(format!(
+                    "θ {t0:.0}° (top) → {t1:.0}° (bottom) × φ {p0:.0}° (left) → {p1:.0}° (right)"
+                ))
+                .style(dim),
+                axis,
+            );
+            f.render_widget(
+                HeatGrid {
+                    values: &d.response,
+                    cursor: r.light,
+                },
+                grid,
+            );
         }
+        None => f.render_widget(
+            Paragraph::new("←→ φ, PgUp/PgDn θ change the light").style(dim),
+            label,
+        ),
     }
 }
 
