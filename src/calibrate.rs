@@ -1030,6 +1030,7 @@ pub struct CalibrateArgs {
 pub enum CalibrateCommand {
     /// The turntable's rotation centre from a rig-form capture folder.
     Center {
+        /// A rig-form capture folder of a part turned on the turntable.
         capture_dir: PathBuf,
         /// Profile for geometry defaults (when the folder has no capture.toml).
         #[arg(long)]
@@ -1046,6 +1047,7 @@ pub enum CalibrateCommand {
     },
     /// Light directions from a chrome-sphere capture (dome form).
     Lights {
+        /// A dome-form capture folder of a chrome sphere.
         chrome_dir: PathBuf,
         /// Sphere mask (white = sphere); default: mask.png in the folder.
         #[arg(long)]

@@ -148,6 +148,7 @@ enum Command {
         /// or --rig sim with --keep-captures); see docs/rigs.md.
         #[arg(long)]
         resume: bool,
+        /// The ABTF file to write (replaced whole when the scan is done).
         #[arg(long)]
         out: PathBuf,
         /// Replace --out even when it is not a regular file (a device node,
@@ -157,7 +158,10 @@ enum Command {
     },
     /// Build an ABTF from a capture folder.
     Build {
+        /// The capture folder (images + capture.csv or an .lp file;
+        /// docs/DESIGN.md, "Capture folder").
         capture_dir: PathBuf,
+        /// The ABTF file to write.
         #[arg(long)]
         out: PathBuf,
         /// Profile for acquisition settings and geometry defaults.
@@ -249,6 +253,7 @@ enum Command {
     Report(abtf_inspect::report::ReportArgs),
     /// Header, situations, size and checksums of an ABTF file.
     Info {
+        /// The ABTF file (a regular file; a folder or device is refused).
         file: PathBuf,
         /// Skip verifying the plane checksums.
         #[arg(long)]
@@ -1250,4 +1255,38 @@ fn demo(out: Option<PathBuf>, profile: &str) -> Result<Outcome> {
         dir.join("reports").join("index.html").display()
     );
     Ok(Outcome::Ok)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    /// Every command and argument says what it is for (`--help`).
+    #[test]
+    fn every_argument_has_help_text() {
+        let mut missing = Vec::new();
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            for a in cmd.get_arguments() {
+                let id = a.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                if a.get_help().is_none() && a.get_long_help().is_none() {
+                    missing.push(format!("{path} {id}"));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                if sub.get_about().is_none() && sub.get_long_about().is_none() {
+                    missing.push(format!("{path} {} (no about)", sub.get_name()));
+                }
+                walk(sub, &format!("{path} {}", sub.get_name()), missing);
+            }
+        }
+        let cmd = Cli::command();
+        walk(&cmd, "abtf-inspect", &mut missing);
+        assert!(missing.is_empty(), "arguments without help: {missing:#?}");
+        let about = cmd.get_long_about().map(|s| s.to_string()).unwrap_or_default();
+        assert!(about.contains("operator station"), "{about}");
+    }
 }

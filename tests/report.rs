@@ -195,7 +195,7 @@ fn report_of_a_damaged_part_shows_every_section() {
     // The batch index beside the report lists it.
     let index = std::fs::read_to_string(root.path().join("reports/index.csv")).expect("index.csv");
     assert!(
-        index.starts_with("part_id,time_utc,verdict,defect_count,report\n"),
+        index.starts_with("part_id,time_utc,verdict,defect_count,report,golden_version,classes,thumbnail\n"),
         "{index}"
     );
     assert!(

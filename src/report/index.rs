@@ -18,13 +18,22 @@ use std::path::{Component, Path, PathBuf};
 use std::time::{Duration, Instant};
 
 /// The header of `index.csv`.
-pub const INDEX_HEADER: [&str; 5] = ["part_id", "time_utc", "verdict", "defect_count", "report"];
+pub const INDEX_HEADER: [&str; 8] = [
+    "part_id",
+    "time_utc",
+    "verdict",
+    "defect_count",
+    "report",
+    "golden_version",
+    "classes",
+    "thumbnail",
+];
 
 /// How long an update waits for the lock before giving up.
 pub const LOCK_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// One row of the batch index.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct IndexEntry {
     pub part_id: String,
     /// RFC 3339 UTC time the report was written.
@@ -34,6 +43,17 @@ pub struct IndexEntry {
     /// The report's `index.html`, relative to the index folder ('/'
     /// separated; absolute when the report lies outside it).
     pub report: String,
+    /// The golden model's version the verdict was made against (empty in
+    /// rows of older builds).
+    #[serde(default)]
+    pub golden_version: String,
+    /// The defects' classes, space separated, each once.
+    #[serde(default)]
+    pub classes: String,
+    /// The report's whole-part overview image, linked like `report`
+    /// (empty: none).
+    #[serde(default)]
+    pub thumbnail: String,
 }
 
 /// `target` relative to the folder `base`, '/'-separated; the absolute
@@ -220,6 +240,9 @@ pub fn update_index(dir: &Path, entry: &IndexEntry) -> Result<PathBuf, ReportErr
             r.verdict.as_str(),
             &r.defect_count.to_string(),
             r.report.as_str(),
+            r.golden_version.as_str(),
+            r.classes.as_str(),
+            r.thumbnail.as_str(),
         ])
         .map_err(|e| csv_err(e.to_string()))?;
     }
@@ -230,32 +253,86 @@ pub fn update_index(dir: &Path, entry: &IndexEntry) -> Result<PathBuf, ReportErr
     Ok(html_path)
 }
 
-/// The index page: newest first.
+/// The index page: newest first, with the whole-part thumbnail, the
+/// golden version, and filters by verdict and class (radio buttons and
+/// CSS `:has()`, no script: the page's policy allows none).
 pub fn index_html(rows: &[IndexEntry]) -> String {
     let mut sorted: Vec<&IndexEntry> = rows.iter().collect();
     sorted.sort_by(|a, b| b.time_utc.cmp(&a.time_utc));
-    let fails = rows.iter().filter(|r| r.verdict == "fail").count();
+    let fails = rows.iter().filter(|r| r.verdict != "pass").count();
+    let mut classes: Vec<&str> = rows
+        .iter()
+        .flat_map(|r| r.classes.split_whitespace())
+        .collect();
+    classes.sort_unstable();
+    classes.dedup();
+    // Class names come from defects.csv: only [a-z0-9-] reach CSS.
+    let css_name = |c: &str| -> String {
+        c.chars()
+            .map(|ch| if ch.is_ascii_alphanumeric() || ch == '-' { ch.to_ascii_lowercase() } else { '_' })
+            .collect()
+    };
+    let mut filter_css = String::from(
+        "body:has(#f-pass:checked) tbody tr:not(.ok){display:none}\
+body:has(#f-fail:checked) tbody tr.ok{display:none}\
+.filters label{margin-right:14px} img.idx{width:64px;height:64px;image-rendering:pixelated}",
+    );
+    for c in &classes {
+        let n = css_name(c);
+        let _ = write!(
+            filter_css,
+            "body:has(#c-{n}:checked) tbody tr:not(.c-{n}){{display:none}}"
+        );
+    }
     let mut o = String::new();
     let _ = write!(
         o,
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>abtf-inspect reports</title>\
-<meta http-equiv=\"Content-Security-Policy\" content=\"default-src 'none'; style-src 'unsafe-inline'\">\
-<style>{}</style></head><body><header class=\"banner neutral\"><div class=\"verdict\">Reports</div><div>{} reports, {} failed</div></header><main><section>\
-<table class=\"grid\"><thead><tr><th>part</th><th>time (UTC)</th><th>verdict</th><th>defects</th><th>report</th></tr></thead><tbody>",
+<meta http-equiv=\"Content-Security-Policy\" content=\"default-src 'none'; img-src 'self'; style-src 'unsafe-inline'\">\
+<style>{}{filter_css}</style></head><body><header class=\"banner neutral\"><div class=\"verdict\">Reports</div><div>{} reports, {} not passed</div></header><main><section>",
         super::html::STYLE_CSS,
         rows.len(),
         fails
     );
+    o.push_str("<form class=\"filters\"><b>Show</b> <label><input type=\"radio\" name=\"v\" id=\"f-all\" checked> all</label><label><input type=\"radio\" name=\"v\" id=\"f-pass\"> passed</label><label><input type=\"radio\" name=\"v\" id=\"f-fail\"> not passed</label>");
+    if !classes.is_empty() {
+        o.push_str(" <b>Class</b> <label><input type=\"radio\" name=\"c\" id=\"c-any\" checked> any</label>");
+        for c in &classes {
+            let _ = write!(
+                o,
+                "<label><input type=\"radio\" name=\"c\" id=\"c-{}\"> {}</label>",
+                css_name(c),
+                esc(c)
+            );
+        }
+    }
+    o.push_str("</form><table class=\"grid\"><thead><tr><th>part</th><th>time (UTC)</th><th>verdict</th><th>defects</th><th>golden version</th><th>report</th></tr></thead><tbody>");
     for r in sorted {
         let ok = r.verdict == "pass";
+        let mut class = String::from(if ok { "ok" } else { "failed" });
+        for c in r.classes.split_whitespace() {
+            let _ = write!(class, " c-{}", css_name(c));
+        }
+        let thumb = if r.thumbnail.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "<img class=\"idx\" src=\"{}\" alt=\"whole part\"> ",
+                esc(&href(&r.thumbnail))
+            )
+        };
+        let defects = if r.classes.is_empty() {
+            r.defect_count.to_string()
+        } else {
+            format!("{} <span class=\"muted\">({})</span>", r.defect_count, esc(&r.classes))
+        };
         let _ = write!(
             o,
-            "<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td><a href=\"{}\">open</a></td></tr>",
-            if ok { "ok" } else { "failed" },
+            "<tr class=\"{class}\"><td>{thumb}{}</td><td>{}</td><td>{}</td><td>{defects}</td><td><code>{}</code></td><td><a href=\"{}\">open</a></td></tr>",
             esc(&r.part_id),
             esc(&r.time_utc),
             esc(&r.verdict.to_uppercase()),
-            r.defect_count,
+            esc(crate::golden::audit::short_version(&r.golden_version)),
             esc(&href(&r.report))
         );
     }
@@ -295,10 +372,32 @@ mod tests {
             verdict: "fail".into(),
             defect_count: 2,
             report: "x/index.html".into(),
+            golden_version: "0123456789abcdef".into(),
+            classes: "dent sc<r>atch".into(),
+            thumbnail: "x/img/anomaly.png".into(),
         }];
         let page = index_html(&rows);
         assert!(!page.contains("<script>alert"), "{page}");
         assert!(page.contains("&lt;script&gt;alert(1)&lt;/script&gt;"));
+        // Version, thumbnail and the filters; class names reach CSS
+        // sanitized, the page escaped.
+        assert!(page.contains("<code>01234567</code>"), "{page}");
+        assert!(page.contains("src=\"x/img/anomaly.png\""));
+        assert!(page.contains("id=\"f-fail\"") && page.contains("id=\"c-dent\""));
+        assert!(page.contains("c-sc_r_atch") && !page.contains("sc<r>atch"));
+    }
+
+    #[test]
+    fn an_index_of_an_older_build_reads_with_empty_new_columns() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        std::fs::write(
+            dir.path().join("index.csv"),
+            "part_id,time_utc,verdict,defect_count,report\nP,2026-12-13T00:00:00Z,pass,0,r/index.html\n",
+        )
+        .expect("old index");
+        let rows = read_index(dir.path()).expect("read");
+        assert_eq!(rows.len(), 1);
+        assert!(rows[0].golden_version.is_empty() && rows[0].thumbnail.is_empty());
     }
 
     #[test]
@@ -314,6 +413,7 @@ mod tests {
                         verdict: if k % 2 == 0 { "pass" } else { "fail" }.into(),
                         defect_count: k,
                         report: format!("r{k}/index.html"),
+                        ..IndexEntry::default()
                     };
                     update_index(d, &e).expect("update");
                 });

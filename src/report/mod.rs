@@ -328,6 +328,18 @@ pub fn write_report(
         verdict: folder.verdict.clone(),
         defect_count: folder.defect_count,
         report: index::relative_link(&index_dir, &dir.join("index.html")),
+        golden_version: folder.summary_str("/golden/version").to_string(),
+        classes: {
+            let mut c: Vec<&str> = folder.defects.iter().map(|d| d.class.as_str()).collect();
+            c.sort_unstable();
+            c.dedup();
+            c.join(" ")
+        },
+        thumbnail: if dir.join("img/anomaly.png").is_file() {
+            index::relative_link(&index_dir, &dir.join("img/anomaly.png"))
+        } else {
+            String::new()
+        },
     };
     let batch_index = if opts.no_index {
         None
