@@ -1286,7 +1286,10 @@ mod tests {
         let cmd = Cli::command();
         walk(&cmd, "abtf-inspect", &mut missing);
         assert!(missing.is_empty(), "arguments without help: {missing:#?}");
-        let about = cmd.get_long_about().map(|s| s.to_string()).unwrap_or_default();
+        let about = cmd
+            .get_long_about()
+            .map(|s| s.to_string())
+            .unwrap_or_default();
         assert!(about.contains("operator station"), "{about}");
     }
 }

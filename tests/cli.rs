@@ -475,6 +475,22 @@ fn golden_then_compare_exit_codes_follow_the_verdict() {
         ],
         "95",
     );
+    // One output rule for every command: render does not replace a folder.
+    std::fs::create_dir_all(p("a-folder")).unwrap();
+    fails(
+        &[
+            "render",
+            s(&fine),
+            "--light",
+            "45,0",
+            "--backend",
+            "cpu",
+            "--out",
+            s(&p("a-folder")),
+        ],
+        "not a regular file",
+    );
+    assert!(p("a-folder").is_dir());
     let o = run(&["info", s(&p("no-such.abtf"))]);
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(text(&o).matches("os error 2").count(), 1, "{}", text(&o));

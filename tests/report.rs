@@ -136,7 +136,14 @@ fn report_of_a_damaged_part_shows_every_section() {
     let index_dir = root.path().join("reports");
     let text = run_report(
         root.path(),
-        &["--compare", s(&cmp), "--out", s(&out), "--index", s(&index_dir)],
+        &[
+            "--compare",
+            s(&cmp),
+            "--out",
+            s(&out),
+            "--index",
+            s(&index_dir),
+        ],
     );
     assert!(text.contains("index.html"), "{text}");
 
@@ -195,7 +202,9 @@ fn report_of_a_damaged_part_shows_every_section() {
     // The batch index beside the report lists it.
     let index = std::fs::read_to_string(root.path().join("reports/index.csv")).expect("index.csv");
     assert!(
-        index.starts_with("part_id,time_utc,verdict,defect_count,report,golden_version,classes,thumbnail\n"),
+        index.starts_with(
+            "part_id,time_utc,verdict,defect_count,report,golden_version,classes,thumbnail\n"
+        ),
         "{index}"
     );
     assert!(

@@ -345,10 +345,16 @@ fn the_defects_table_starts_on_the_first_screen() {
     let v: serde_json::Value = serde_json::from_str(&text).expect("layout JSON");
     assert_eq!(v["width"].as_f64(), Some(1400.0), "{v}");
     let top = v["defects_top"].as_f64().expect("a defects table");
-    assert!(top < 900.0, "the defects table starts at {top} px: below the first screen");
+    assert!(
+        top < 900.0,
+        "the defects table starts at {top} px: below the first screen"
+    );
     // Rules are in words, with units.
     let page = std::fs::read_to_string(f.report.join("index.html")).expect("page");
-    assert!(page.contains("found, none allowed") || page.contains("allowed"), "rules in words");
+    assert!(
+        page.contains("found, none allowed") || page.contains("allowed"),
+        "rules in words"
+    );
     assert!(page.contains("position x, y (mm)") && page.contains("score × threshold"));
 }
 

@@ -52,6 +52,10 @@ pub struct RenderArgs {
     /// median at sRGB grey 118-149 (docs/report.md).
     #[arg(long, default_value = "auto")]
     pub exposure: String,
+    /// Replace --out even when it is not a regular file (a device node, a
+    /// FIFO, a folder).
+    #[arg(long)]
+    pub force: bool,
     /// auto, vulkan, gl or cpu (auto also reads WGPU_BACKEND).
     #[arg(long, default_value = "auto")]
     pub backend: String,
@@ -137,6 +141,23 @@ fn write_png(img: &image::RgbaImage, path: &Path) -> Result<()> {
 
 /// Run `abtf-inspect render`.
 pub fn run(args: &RenderArgs) -> Result<()> {
+    // The output rule of every command: a regular file (or none) is
+    // replaced, anything else only with --force; a link writes its target.
+    let o = crate::fsutil::check_output(
+        &args.out,
+        crate::fsutil::OutputKind::File,
+        args.force,
+        &|_| Ok(()),
+    )?;
+    if let Some(note) = &o.note {
+        eprintln!("note: {note}");
+    }
+    let mut resolved = args.clone();
+    resolved.out = o.path;
+    run_checked(&resolved)
+}
+
+fn run_checked(args: &RenderArgs) -> Result<()> {
     let backend: Backend = args
         .backend
         .parse()

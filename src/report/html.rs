@@ -667,7 +667,11 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
         let _ = write!(
             o,
             "<figure class=\"anomaly\">{}<figcaption>The whole part: anomaly score, golden frame (0 → {}); cyan: defect outlines and numbers</figcaption></figure>",
-            img(a, "anomaly score map with the defects outlined and numbered", "view"),
+            img(
+                a,
+                "anomaly score map with the defects outlined and numbered",
+                "view"
+            ),
             fmt_num(views::anomaly_color_max(folder))
         );
     }
@@ -675,7 +679,11 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
     if folder.defects.is_empty() {
         o.push_str("<p>No defects found.</p>");
     } else {
-        let mm = folder.summary.pointer("/golden/mm_per_px").and_then(Value::as_f64).unwrap_or(0.0);
+        let mm = folder
+            .summary
+            .pointer("/golden/mm_per_px")
+            .and_then(Value::as_f64)
+            .unwrap_or(0.0);
         let high = folder.threshold_high;
         o.push_str("<table class=\"grid defects\"><thead><tr><th>#</th><th>class</th><th>position x, y (mm)</th><th>size (mm)</th><th>area (mm²)</th><th title=\"peak anomaly score over the threshold that seeds a defect\">score × threshold</th><th>shows best at light θ, φ</th><th>golden</th><th>sample</th><th>score</th></tr></thead><tbody>");
         for d in &folder.defects {
@@ -705,7 +713,11 @@ fn defects_section(o: &mut String, folder: &CompareFolder, views: &Views, has_vi
                     format!("{}, {} px", fmt_num(d.centroid_x), fmt_num(d.centroid_y))
                 },
                 if mm > 0.0 {
-                    format!("{:.1} × {:.1}", f64::from(d.width) * mm, f64::from(d.height) * mm)
+                    format!(
+                        "{:.1} × {:.1}",
+                        f64::from(d.width) * mm,
+                        f64::from(d.height) * mm
+                    )
                 } else {
                     format!("{} × {} px", d.width, d.height)
                 },

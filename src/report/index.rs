@@ -269,7 +269,13 @@ pub fn index_html(rows: &[IndexEntry]) -> String {
     // Class names come from defects.csv: only [a-z0-9-] reach CSS.
     let css_name = |c: &str| -> String {
         c.chars()
-            .map(|ch| if ch.is_ascii_alphanumeric() || ch == '-' { ch.to_ascii_lowercase() } else { '_' })
+            .map(|ch| {
+                if ch.is_ascii_alphanumeric() || ch == '-' {
+                    ch.to_ascii_lowercase()
+                } else {
+                    '_'
+                }
+            })
             .collect()
     };
     let mut filter_css = String::from(
@@ -324,7 +330,11 @@ body:has(#f-fail:checked) tbody tr.ok{display:none}\
         let defects = if r.classes.is_empty() {
             r.defect_count.to_string()
         } else {
-            format!("{} <span class=\"muted\">({})</span>", r.defect_count, esc(&r.classes))
+            format!(
+                "{} <span class=\"muted\">({})</span>",
+                r.defect_count,
+                esc(&r.classes)
+            )
         };
         let _ = write!(
             o,

@@ -161,7 +161,11 @@ pub fn write_views(
         let scale = 3;
         let tw = crate::render::views::text_width(&label, scale);
         let (x, y) = (i64::from(d.x * zoom), i64::from(d.y * zoom) - 19);
-        let y = if y < 0 { i64::from((d.y + d.height) * zoom) + 2 } else { y };
+        let y = if y < 0 {
+            i64::from((d.y + d.height) * zoom) + 2
+        } else {
+            y
+        };
         for yy in y.max(0)..(y + 18).min(i64::from(overview.height())) {
             for xx in x.max(0)..(x + tw + 4).min(i64::from(overview.width())) {
                 overview.put_pixel(xx as u32, yy as u32, image::Rgba([0, 0, 0, 255]));

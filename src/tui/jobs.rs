@@ -1228,7 +1228,34 @@ fn render_worker(rx: Receiver<RenderRequest>, tx: Sender<JobMsg>) {
                 .difference_view(&mut renderer, &lights, &vo, None)
                 .map_err(|e| e.to_string())?;
             let keep = dv.image.height().saturating_sub(dv.legend_rows).max(1);
-            let d = image::imageops::crop_imm(&dv.image, 0, 0, dv.image.width(), keep).to_image();
+            let mut d =
+                image::imageops::crop_imm(&dv.image, 0, 0, dv.image.width(), keep).to_image();
+            // The whole part: every defect's box on the difference view
+            // (two view pixels wide, so it survives the box filter).
+            if req.zoom_defect.is_none() {
+                let (gw, gh) = cmp.size();
+                let (sx, sy) = (
+                    d.width() as f32 / gw.max(1) as f32,
+                    d.height() as f32 / gh.max(1) as f32,
+                );
+                let line = (2 * ss).max(1);
+                for b in cmp.defects() {
+                    let x0 = ((b.x as f32 - 1.0) * sx).max(0.0) as u32;
+                    let y0 = ((b.y as f32 - 1.0) * sy).max(0.0) as u32;
+                    let x1 = (((b.x + b.width) as f32 + 1.0) * sx) as u32;
+                    let y1 = (((b.y + b.height) as f32 + 1.0) * sy) as u32;
+                    let (x1, y1) = (x1.min(d.width() - 1), y1.min(d.height() - 1));
+                    for y in y0..=y1 {
+                        for x in x0..=x1 {
+                            let edge =
+                                x < x0 + line || x + line > x1 || y < y0 + line || y + line > y1;
+                            if edge {
+                                d.put_pixel(x, y, image::Rgba([0, 229, 255, 255]));
+                            }
+                        }
+                    }
+                }
+            }
             Ok(Views {
                 seq: req.seq,
                 golden: thumb_of_rgba(&box_down(&g, tw, th)),

@@ -419,8 +419,7 @@ fn verdict_banner(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'stati
 
 fn draw_result(f: &mut Frame, r: &ResultState, area: Rect, gfx: &mut Graphics) {
     let bh = banner_rows_for(area.height);
-    let [banner, rest] =
-        Layout::vertical([Constraint::Length(bh), Constraint::Min(0)]).areas(area);
+    let [banner, rest] = Layout::vertical([Constraint::Length(bh), Constraint::Min(0)]).areas(area);
     if bh >= BANNER_ROWS {
         f.render_widget(verdict_banner(&r.outcome, r.report.as_ref()), banner);
     } else {
@@ -461,7 +460,10 @@ fn verdict_line(o: &Outcome, report: Option<&ReportState>) -> Paragraph<'static>
         Some(ReportState::Failed(_)) => "report failed; F6 retries".to_string(),
     };
     Paragraph::new(Line::from(vec![
-        Span::styled(format!(" {word} "), Style::new().add_modifier(Modifier::BOLD)),
+        Span::styled(
+            format!(" {word} "),
+            Style::new().add_modifier(Modifier::BOLD),
+        ),
         Span::raw(format!(
             " part {} · {} defect{} · {:.1} s · {report}",
             o.part_id,
@@ -598,7 +600,11 @@ fn draw_defects_compact(f: &mut Frame, r: &ResultState, area: Rect) {
                 (Some(th), Some(ph)) => format!(" · light θ {th:.1}° φ {ph:.1}°"),
                 _ => String::new(),
             };
-            let zoom = if !r.whole_part { " · zoom (Tab: whole part)" } else { "" };
+            let zoom = if !r.whole_part {
+                " · zoom (Tab: whole part)"
+            } else {
+                ""
+            };
             lines.push(Line::from(Span::styled(
                 format!("{at}{light}{zoom}"),
                 Style::new().fg(Color::Cyan),
@@ -610,9 +616,10 @@ fn draw_defects_compact(f: &mut Frame, r: &ResultState, area: Rect) {
             format!(" report: {e}"),
             Style::new().fg(Color::Red),
         ))),
-        Some(ReportState::Done(p)) if o.defects.is_empty() => lines.push(Line::from(
-            Span::styled(format!(" report: {}", p.display()), Style::new().fg(Color::DarkGray)),
-        )),
+        Some(ReportState::Done(p)) if o.defects.is_empty() => lines.push(Line::from(Span::styled(
+            format!(" report: {}", p.display()),
+            Style::new().fg(Color::DarkGray),
+        ))),
         _ => {}
     }
     f.render_widget(Paragraph::new(lines), area);
@@ -671,7 +678,6 @@ fn draw_views(f: &mut Frame, r: &ResultState, area: Rect, side: u16, gfx: &mut G
         }
         (None, None) => f.render_widget(Paragraph::new("rendering…"), images),
     }
-
 }
 
 /// The selected defect's angular response (θ down, φ across) with its axes.
