@@ -148,6 +148,35 @@ pub const STAIN_MIN_NEAR_ZENITH: f64 = 0.2;
 /// reach 16; the edge lines seen on good parts are ragged and narrower.
 pub const EXTENDED_MIN_CORE_PX: usize = 16;
 
+/// Longest (length over width, from the second moments) a region found by
+/// the extended-region rule alone may be. Faint areal damage (coating
+/// faults, stains) is a blob or a short streak; a faint band along the
+/// whole part is the material's own groove (brushed steel: good parts of
+/// the unseen 12-bit rig, `eval --unseen-rig`, were rejected for 89 × 5 px
+/// bands with no pixel above `threshold_high`, elongation about 18). A
+/// 3-px line 32 px long (elongation about 11) is still kept. Damage above
+/// `threshold_high` anywhere is seeded whatever its shape.
+pub const EXTENDED_MAX_ELONGATION: f64 = 12.0;
+
+/// sqrt(λ1 / λ2) of a region's pixel covariance (moments `[n, Σx, Σy, Σxx,
+/// Σyy, Σxy]`); ∞ for a straight line of pixels.
+fn elongation_of(m: &[f64; 6]) -> f64 {
+    let n = m[0];
+    if n < 2.0 {
+        return 1.0;
+    }
+    let (mx, my) = (m[1] / n, m[2] / n);
+    // Pixels are unit squares: each adds 1/12 to its own variance.
+    let sxx = m[3] / n - mx * mx + 1.0 / 12.0;
+    let syy = m[4] / n - my * my + 1.0 / 12.0;
+    let sxy = m[5] / n - mx * my;
+    let tr = sxx + syy;
+    let det = (sxx * syy - sxy * sxy).max(0.0);
+    let disc = (tr * tr / 4.0 - det).max(0.0).sqrt();
+    let (l1, l2) = (tr / 2.0 + disc, (tr / 2.0 - disc).max(1e-12));
+    (l1 / l2).sqrt()
+}
+
 /// Fewest pixels above `high` that seed a region on evidence the plain
 /// per-situation score does not hold (`segment_with_core`: the coherent and
 /// smoothed scores of `inspect::coherent`). Those scores answer for damage
@@ -346,8 +375,23 @@ pub fn segment_with_core(
             }
         }
     }
-    for (s, &c) in seeded.iter_mut().zip(&core) {
-        *s |= c >= EXTENDED_MIN_CORE_PX;
+    // Second moments of each label (for its elongation).
+    let mut mom = vec![[0f64; 6]; n_labels + 1]; // n, Σx, Σy, Σxx, Σyy, Σxy
+    for (x, y, l) in labels.enumerate_pixels() {
+        let m = &mut mom[l[0] as usize];
+        let (xf, yf) = (f64::from(x), f64::from(y));
+        m[0] += 1.0;
+        m[1] += xf;
+        m[2] += yf;
+        m[3] += xf * xf;
+        m[4] += yf * yf;
+        m[5] += xf * yf;
+    }
+    for (l, (s, &c)) in seeded.iter_mut().zip(&core).enumerate() {
+        if *s || c < EXTENDED_MIN_CORE_PX {
+            continue;
+        }
+        *s = elongation_of(&mom[l]) <= EXTENDED_MAX_ELONGATION;
     }
     seeded[0] = false;
     let mut mask = GrayImage::from_fn(width, height, |x, y| {
@@ -595,6 +639,22 @@ mod tests {
         // Without a plain score every pixel over high seeds, as before.
         let seg = segment(&combined, 40, 20, 6.0, 3.0, 0, 1.0);
         assert_eq!(seg.regions.len(), 4);
+    }
+
+    #[test]
+    fn a_faint_band_along_the_part_is_texture() {
+        // 89 × 5 px below high: a groove of brushed steel, not a defect;
+        // the same band with one pixel over high is one.
+        let band = |x: u32, y: u32| (3..92).contains(&x) && (54..59).contains(&y);
+        let s = image(96, 96, |x, y| if band(x, y) { 4.0 } else { 0.5 });
+        assert_eq!(segment(&s, 96, 96, 6.0, 3.0, 0, 2.0).regions.len(), 0);
+        let s = image(96, 96, |x, y| match (x, y) {
+            (50, 56) => 8.0,
+            _ if band(x, y) => 4.0,
+            _ => 0.5,
+        });
+        assert_eq!(segment(&s, 96, 96, 6.0, 3.0, 0, 2.0).regions.len(), 1);
+        assert!(elongation_of(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]) == 1.0);
     }
 
     #[test]
