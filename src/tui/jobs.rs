@@ -1254,6 +1254,21 @@ fn render_worker(rx: Receiver<RenderRequest>, tx: Sender<JobMsg>) {
                             }
                         }
                     }
+                    // Its number above the box (below it at the top edge).
+                    let th_px = 6 * i64::from(ss);
+                    let ty = if i64::from(y0) >= th_px {
+                        i64::from(y0) - th_px
+                    } else {
+                        i64::from(y1) + i64::from(ss)
+                    };
+                    crate::render::views::draw_text(
+                        &mut d,
+                        &b.id.to_string(),
+                        i64::from(x0),
+                        ty,
+                        ss,
+                        image::Rgba([0, 229, 255, 255]),
+                    );
                 }
             }
             Ok(Views {
