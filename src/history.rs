@@ -617,11 +617,16 @@ impl CurrentVersions {
         if r.golden_version.is_empty() {
             return None;
         }
-        let now = self
-            .0
-            .entry(r.golden.clone())
-            .or_insert_with(|| crate::golden::audit::version_of(Path::new(&r.golden)).ok());
-        now.as_ref().map(|v| *v == r.golden_version)
+        self.now(&r.golden).map(|v| v == r.golden_version)
+    }
+
+    /// The version the golden model folder `golden` has now (`None`: it
+    /// cannot be opened).
+    pub fn now(&mut self, golden: &str) -> Option<&str> {
+        self.0
+            .entry(golden.to_string())
+            .or_insert_with(|| crate::golden::audit::version_of(Path::new(golden)).ok())
+            .as_deref()
     }
 }
 

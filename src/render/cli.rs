@@ -19,8 +19,7 @@
 use super::scene::{Camera, Light, LightSet, Mesh, MeshKind};
 use super::texture::RelightTexture;
 use super::views::{
-    Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, exposure_for_linear,
-    write_gif,
+    Comparison, SweepKind, ViewOptions, auto_exposure, describe_lights, probe_exposure, write_gif,
 };
 use super::{Backend, FrameSpec, Output, Renderer};
 use anyhow::{Context, Result, anyhow, bail};
@@ -206,21 +205,11 @@ fn run_checked(args: &RenderArgs) -> Result<()> {
     // Automatic: the view itself under its lights, at most 128 px across,
     // exposed by its percentiles (`exposure_for_linear`); --exposure K
     // multiplies it.
-    let exposure = exposure.unwrap_or(1.0) * {
-        let k = (w.max(h) as f32 / 128.0).max(1.0);
-        let probe = FrameSpec {
-            width: ((w as f32 / k).round() as u32).max(1),
-            height: ((h as f32 / k).round() as u32).max(1),
-            camera,
-            exposure: 1.0,
-            output: Output::Linear,
-        };
-        let f = renderer.render(&mut tex, &mesh, &lights, &probe)?;
-        match f.linear().and_then(exposure_for_linear) {
+    let exposure = exposure.unwrap_or(1.0)
+        * match probe_exposure(&mut renderer, &mut tex, &mesh, &lights, camera, (w, h))? {
             Some(e) => e,
             None => auto_exposure(&mut tex)?,
-        }
-    };
+        };
     let spec = FrameSpec {
         width: w,
         height: h,

@@ -366,22 +366,11 @@ impl Comparison {
         }
         let mesh = self.mesh(&opts.mesh)?;
         let (w, h) = self.size();
-        let (fw, fh) = (
+        let size = (
             if opts.width == 0 { w } else { opts.width },
             if opts.height == 0 { h } else { opts.height },
         );
-        let k = (fw.max(fh) as f32 / 128.0).max(1.0);
-        let spec = FrameSpec {
-            width: ((fw as f32 / k).round() as u32).max(1),
-            height: ((fh as f32 / k).round() as u32).max(1),
-            camera: opts.camera,
-            exposure: 1.0,
-            output: Output::Linear,
-        };
-        let f = r.render(&mut self.golden, &mesh, lights, &spec)?;
-        let e = f
-            .linear()
-            .and_then(exposure_for_linear)
+        let e = probe_exposure(r, &mut self.golden, &mesh, lights, opts.camera, size)?
             .unwrap_or(self.exposure);
         self.exposures.push((key, e));
         Ok(e)
@@ -831,6 +820,30 @@ pub fn exposure_for_linear(rgba: &[f32]) -> Option<f32> {
     let (p50, p90, p99) = (q(50), q(90), q(99));
     let e = (0.8 / p99).clamp(0.18 / p50, 0.30 / p50).min(0.95 / p90);
     (e.is_finite() && e > 0.0).then_some(e)
+}
+
+/// The automatic exposure of a view of `size` pixels: `texture` rendered
+/// under `lights` at exposure 1 and at most 128 px across, exposed by
+/// [`exposure_for_linear`] (`None`: nothing lit).
+pub fn probe_exposure(
+    r: &mut Renderer,
+    texture: &mut RelightTexture,
+    mesh: &Mesh,
+    lights: &LightSet,
+    camera: Camera,
+    size: (u32, u32),
+) -> Result<Option<f32>, RenderError> {
+    let (w, h) = size;
+    let k = (w.max(h) as f32 / 128.0).max(1.0);
+    let spec = FrameSpec {
+        width: ((w as f32 / k).round() as u32).max(1),
+        height: ((h as f32 / k).round() as u32).max(1),
+        camera,
+        exposure: 1.0,
+        output: Output::Linear,
+    };
+    let f = r.render(texture, mesh, lights, &spec)?;
+    Ok(f.linear().and_then(exposure_for_linear))
 }
 
 pub fn auto_exposure(texture: &mut RelightTexture) -> Result<f32, RenderError> {

@@ -618,25 +618,25 @@ window.addEventListener('unhandledrejection',function(e){{window.__reportErrors.
 fn rule_in_words(rule: &str, value: f64, limit: f64) -> String {
     let n = |v: f64| fmt_num(v);
     let count = |v: f64| format!("{}", v.round() as i64);
+    let plural = if value.round() == 1.0 { "" } else { "s" };
+    // "none allowed" for a zero limit, else "at most LIMIT allowed".
+    let allowed = |shown: String| {
+        if limit <= 0.0 {
+            "none".to_string()
+        } else {
+            format!("at most {shown}")
+        }
+    };
     let text = match rule {
         "max_defect_count" => format!(
-            "{} defect{} found, {} allowed",
+            "{} defect{plural} found, {} allowed",
             count(value),
-            if value.round() == 1.0 { "" } else { "s" },
-            if limit <= 0.0 {
-                "none".to_string()
-            } else {
-                format!("at most {}", count(limit))
-            }
+            allowed(count(limit))
         ),
         "max_defect_area_mm2" => format!(
             "defect area {} mm² in all, {} allowed",
             n(value),
-            if limit <= 0.0 {
-                "none".to_string()
-            } else {
-                format!("at most {} mm²", n(limit))
-            }
+            allowed(format!("{} mm²", n(limit)))
         ),
         "max_invalid_fraction" => format!(
             "{} % of the part could not be inspected, at most {} % allowed",
@@ -645,9 +645,8 @@ fn rule_in_words(rule: &str, value: f64, limit: f64) -> String {
         ),
         r => match r.strip_prefix("max_count_per_class.") {
             Some(class) => format!(
-                "{} {class} defect{}, at most {} allowed",
+                "{} {class} defect{plural}, at most {} allowed",
                 count(value),
-                if value.round() == 1.0 { "" } else { "s" },
                 count(limit)
             ),
             None => format!("{r}: {} against the limit {}", n(value), n(limit)),

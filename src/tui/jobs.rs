@@ -181,15 +181,14 @@ impl Jobs {
                         })
                         .map_err(|e| e.to_string());
                     if let Ok(rows) = &r {
-                        let mut versions = std::collections::HashMap::new();
-                        for row in rows {
-                            if !versions.contains_key(&row.golden)
-                                && let Ok(v) =
-                                    crate::golden::audit::version_of(Path::new(&row.golden))
-                            {
-                                versions.insert(row.golden.clone(), v);
-                            }
-                        }
+                        let mut current = crate::history::CurrentVersions::default();
+                        let versions = rows
+                            .iter()
+                            .filter_map(|row| {
+                                let v = current.now(&row.golden)?.to_string();
+                                Some((row.golden.clone(), v))
+                            })
+                            .collect();
                         let _ = tx.send(JobMsg::HistoryVersions(versions));
                     }
                     let _ = tx.send(JobMsg::HistoryRows(r));
