@@ -27,9 +27,18 @@ fn pending() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
     PENDING.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// Note a temporary that an interrupt must remove.
-pub fn register_temp(path: &Path) {
-    pending().push(path.to_path_buf());
+/// Create the temporary `path` with `create` and register it under one
+/// lock: an interrupt's cleanup either sees it or ran first and holds the
+/// registry until the process exits ([`cleanup_registered`]), so no
+/// temporary is ever left between creation and registration.
+pub fn create_registered<T>(
+    path: &Path,
+    create: impl FnOnce(&Path) -> std::io::Result<T>,
+) -> std::io::Result<T> {
+    let mut p = pending();
+    let made = create(path)?;
+    p.push(path.to_path_buf());
+    Ok(made)
 }
 
 /// Forget a temporary (renamed into place, or removed).
@@ -40,10 +49,12 @@ pub fn unregister_temp(path: &Path) {
 /// Remove every registered temporary (files and folders) and the ABTF
 /// writers' temporaries; returns how many were removed. For the interrupt
 /// handler, which then exits without unwinding.
+/// The registry stays locked afterwards (the process exits next), so no
+/// temporary is created after it ([`create_registered`]).
 pub fn cleanup_registered() -> usize {
-    let paths: Vec<PathBuf> = std::mem::take(&mut *pending());
+    let mut paths = pending();
     let mut removed = 0;
-    for p in paths {
+    for p in paths.drain(..) {
         let gone = match std::fs::symlink_metadata(&p) {
             Ok(m) if m.is_dir() => std::fs::remove_dir_all(&p).is_ok(),
             Ok(_) => std::fs::remove_file(&p).is_ok(),
@@ -51,6 +62,7 @@ pub fn cleanup_registered() -> usize {
         };
         removed += usize::from(gone);
     }
+    std::mem::forget(paths);
     removed + crate::abtf::cleanup_temp_files()
 }
 
@@ -69,9 +81,8 @@ pub(crate) fn temp_sibling(target: &Path) -> PathBuf {
 /// on failure the temporary file is removed and `path` is untouched.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = temp_sibling(path);
-    register_temp(&tmp);
     let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+        let mut f = create_registered(&tmp, |p| std::fs::File::create(p))?;
         f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
@@ -157,8 +168,7 @@ impl TempDir {
             ));
         }
         let path = temp_sibling(target);
-        std::fs::create_dir(&path)?;
-        register_temp(&path);
+        create_registered(&path, |p| std::fs::create_dir(p))?;
         Ok(Self { path, keep: false })
     }
 

@@ -85,6 +85,9 @@ impl AbtfWriter {
             ))
         })?;
         let temp_path = temp_path_for(path)?;
+        // Created and registered under one lock: an interrupt's cleanup
+        // either finds it or comes first and keeps the lock until exit.
+        let mut pending = lock(&PENDING);
         let file = OpenOptions::new()
             .read(true)
             .write(true)
@@ -94,7 +97,8 @@ impl AbtfWriter {
                 path: temp_path.clone(),
                 source,
             })?;
-        lock(&PENDING).push(temp_path.clone());
+        pending.push(temp_path.clone());
+        drop(pending);
         let n = header.situations.len();
         // From here on Drop removes the temporary on any error.
         let writer = Self {
@@ -276,12 +280,21 @@ fn unregister(path: &Path) {
 /// Delete the temporary files of every writer still alive in this process
 /// and return how many were removed. For an interrupt handler (Ctrl-C) that
 /// is about to exit without unwinding: writers still running afterwards fail
-/// on `finish` and never touch their target paths.
+/// on `finish` and never touch their target paths, and the registry stays
+/// locked until the process exits, so no writer creates a new temporary
+/// after the cleanup (`AbtfWriter::create` creates under that lock).
 pub fn cleanup_temp_files() -> usize {
-    remove_pending(|_| true)
+    let mut pending = lock(&PENDING);
+    let removed = pending
+        .drain(..)
+        .filter(|p| std::fs::remove_file(p).is_ok())
+        .count();
+    std::mem::forget(pending);
+    removed
 }
 
 /// Remove (and forget) the pending temporaries `which` selects.
+#[cfg(test)]
 fn remove_pending(which: impl Fn(&Path) -> bool) -> usize {
     let mut removed = Vec::new();
     lock(&PENDING).retain(|p| {

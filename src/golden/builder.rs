@@ -212,9 +212,9 @@ impl TempDir {
         tmp.push(name);
         tmp.push(format!(".tmp-{}-{n}", std::process::id()));
         let path = target.with_file_name(tmp);
-        std::fs::create_dir(&path).map_err(|e| io_err(&path, e))?;
         // An interrupt removes it (`fsutil::install_signal_cleanup`).
-        crate::fsutil::register_temp(&path);
+        crate::fsutil::create_registered(&path, |p| std::fs::create_dir(p))
+            .map_err(|e| io_err(&path, e))?;
         Ok(Self { path, keep: false })
     }
 }
